@@ -537,6 +537,36 @@ def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, 
     return dict(history=history, final=final, agent=agent)
 
 
+def reference_returns(env_name, n_goals=20, gamma=0.99, eval_seed=10_000):
+    """Does solving the object task pay under the Oracle's reward -||ag - g||? On the evaluation
+    goals, the discounted return and final distances of two fixed policies: 'scripted'
+    (envs.scripted_action: pusher = push the puck, then reach the hand goal; pickplace = place the
+    cube) and 'hand_only' (straight to the hand goal, object ignored, what a stuck Oracle does).
+    Pusher and pickplace only (their goal is [hand, object] with equal halves)."""
+    import envs
+    env = envs.make(env_name)
+    if env_name not in ("pusher", "pickplace"):
+        raise ValueError(f"reference_returns: pusher or pickplace, got {env_name!r}")
+    k, step = env.goal_dim // 2, env.scene["hand_step"]  # hand = goal[:k] = state[:k]
+    policies = {"scripted": lambda o: envs.scripted_action(env, o),
+                "hand_only": lambda o: np.append(np.clip((o["desired_goal"][:k] - o["state"][:k]) / step, -1, 1),
+                                                 np.zeros(env.action_dim - k))}
+    out = {}
+    for name, policy in policies.items():
+        ret, obj, hand = [], [], []
+        for i in range(n_goals):
+            obs, _ = env.reset(seed=eval_seed + i)
+            total = 0.0
+            for t in range(env.max_episode_steps):
+                obs, r, _, _, info = env.step(policy(obs))
+                total += gamma ** t * r
+            ret.append(total), obj.append(info["object_distance"]), hand.append(info["hand_distance"])
+        out[name] = dict(discounted_return=float(np.mean(ret)), object_distance=float(np.mean(obj)),
+                         hand_distance=float(np.mean(hand)))
+    env.close()
+    return out
+
+
 def bench_updates(cfg=None, obs_dim=7, goal_dim=6, action_dim=4, n=300):
     """Gradient steps per second at the given sizes on random data (one thread)."""
     cfg = cfg or TD3Config()
@@ -564,6 +594,8 @@ def config_from_args(argv=None):
     p.add_argument("--epoch-steps", type=int, default=1000, help="env steps per epoch (one evaluation each)")
     p.add_argument("--eval-episodes", type=int, default=20, help="fixed evaluation goals per evaluation")
     p.add_argument("--bench", action="store_true", help="print gradient updates/s at the configured sizes")
+    p.add_argument("--returns", metavar="ENV", help="discounted return of a scripted and a hand-only policy "
+                                                    "under the Oracle's reward (pusher/pickplace)")
     for f in dataclasses.fields(TD3Config):
         kw = dict(default=f.default, help=f.metadata["help"])
         if isinstance(f.default, bool):
@@ -581,6 +613,11 @@ def config_from_args(argv=None):
 def main(argv=None):
     args, cfg = config_from_args(argv)
     torch.set_num_threads(1)
+    if args.returns:
+        for name, r in reference_returns(args.returns, gamma=cfg.gamma).items():
+            print(f"{args.returns} | {name:9s} | discounted return {r['discounted_return']:7.2f} (gamma {cfg.gamma}) | "
+                  f"final object distance {r['object_distance']:.4f} | hand {r['hand_distance']:.4f}")
+        return
     if args.bench or not args.oracle:
         ups = bench_updates(cfg)
         print(f"TD3 updates/s (1 thread, hidden {cfg.hidden}, batch {cfg.batch_size}): {ups:.0f}")

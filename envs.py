@@ -906,13 +906,20 @@ def _segment_distance(p, a, b):
 
 
 def _scripted_pusher(env, state, goal):
-    """Get behind the puck (circling around it if needed), then push it along the line to its goal."""
+    """Get behind the puck (circling around it if needed), push it along the line to its goal,
+    then take the hand to its own goal, stepping sideways when the straight way would touch the puck."""
     s = env.scene
     hand, puck, target = state[:2].astype(float), state[2:4].astype(float), np.asarray(goal[2:4], float)
     R = s["hand_radius"] + s["puck_radius"]  # centre distance at contact
     dist = np.linalg.norm(target - puck)
     if dist < 0.005:
-        return np.zeros(2)
+        hand_goal = np.asarray(goal[:2], float)
+        if _segment_distance(puck, hand, hand_goal) > R + 0.003:
+            return _toward(hand_goal, hand, s["hand_step"])
+        away = hand - puck
+        side = np.array([-away[1], away[0]]) / max(np.linalg.norm(away), 1e-9)
+        side *= np.sign(side @ (hand_goal - hand)) or 1.0  # round the puck on the goal's side
+        return _toward(puck + (R + 0.02) * (away / max(np.linalg.norm(away), 1e-9) + side), hand, s["hand_step"])
     u = (target - puck) / dist  # push direction
     n = np.array([-u[1], u[0]])
     along, side = (hand - puck) @ u, (hand - puck) @ n
@@ -930,7 +937,8 @@ def _scripted_pusher(env, state, goal):
 
 
 def _scripted_pickplace(env, state, goal):
-    """Open above the cube, descend, close, carry to the goal (in the air or onto the table)."""
+    """Open above the cube, descend, close, carry to the goal (in the air or onto the table); a
+    cube placed on the table is let go and the open hand goes to its own goal above the cube."""
     s = env.scene
     h, off = s["cube_half"], np.array([0.0, 0.0, s["grasp_offset"]])
     hand, grip, cube = state[:3].astype(float), float(state[3]), state[4:7].astype(float)
@@ -952,8 +960,12 @@ def _scripted_pickplace(env, state, goal):
         elif on_table_goal and xy_error < 0.01 and abs(cube[2] - cube_goal[2]) < 0.004:
             return act(hand, 1.0)  # placed: let go
         return act(carry, -1.0)  # keep squeezing
-    if np.linalg.norm(cube - cube_goal) < 0.01:
-        return act(hand, 1.0)  # done (cube on its table goal): stay open
+    if np.linalg.norm(cube - cube_goal) < 0.01:  # placed on its table goal: open hand to its own goal
+        hand_goal = np.asarray(goal[:3], float)
+        if np.linalg.norm(hand[:2] - hand_goal[:2]) > 0.01:  # lift, travel above the cube's height
+            return act(np.append(hand[:2] if hand[2] < clear_z - 0.01 else hand_goal[:2],
+                                 max(clear_z, hand_goal[2])), 1.0)
+        return act(hand_goal, 1.0)
     above = np.append(cube[:2], max(clear_z, cube[2] - off[2]))
     if np.linalg.norm(hand[:2] - cube[:2]) > 0.008:
         if hand[2] < clear_z - 0.01 and np.linalg.norm(hand[:2] - cube[:2]) > 0.02:

@@ -222,6 +222,17 @@ def test_scripted_controller_solves_task(all_envs, name):
         assert lifted >= 3
 
 
+@pytest.mark.parametrize("name", ["pusher", "pickplace"])
+def test_solving_the_object_task_pays_under_the_oracle_reward(name):
+    """The scripted expert (object placed, then the hand to its own goal) earns a clearly higher
+    discounted -||ag - g|| return than going straight to the hand goal: a stuck Oracle is an
+    exploration failure, not the reward's optimum."""
+    r = agent.reference_returns(name, n_goals=5)
+    assert r["scripted"]["object_distance"] < 0.01 and r["scripted"]["hand_distance"] < 0.02
+    assert r["hand_only"]["hand_distance"] < 0.01 and r["hand_only"]["object_distance"] > 0.05
+    assert r["scripted"]["discounted_return"] > r["hand_only"]["discounted_return"] + 1.0
+
+
 # ==============================================================================================
 # physics: Tests of physics.py.
 # ==============================================================================================
