@@ -540,13 +540,13 @@ def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, 
 def reference_returns(env_name, n_goals=20, gamma=0.99, eval_seed=10_000):
     """Does solving the object task pay under the Oracle's reward -||ag - g||? On the evaluation
     goals, the discounted return and final distances of two fixed policies: 'scripted'
-    (envs.scripted_action: pusher = push the puck, then reach the hand goal; pickplace = place the
-    cube) and 'hand_only' (straight to the hand goal, object ignored, what a stuck Oracle does).
+    (envs.scripted_action: push the puck or place the cube, then take the hand to its goal) and
+    'hand_only' (straight to the hand goal, object ignored, what a stuck Oracle does).
     Pusher and pickplace only (their goal is [hand, object] with equal halves)."""
     import envs
-    env = envs.make(env_name)
     if env_name not in ("pusher", "pickplace"):
         raise ValueError(f"reference_returns: pusher or pickplace, got {env_name!r}")
+    env = envs.make(env_name)
     k, step = env.goal_dim // 2, env.scene["hand_step"]  # hand = goal[:k] = state[:k]
     policies = {"scripted": lambda o: envs.scripted_action(env, o),
                 "hand_only": lambda o: np.append(np.clip((o["desired_goal"][:k] - o["state"][:k]) / step, -1, 1),

@@ -916,10 +916,10 @@ def _scripted_pusher(env, state, goal):
         hand_goal = np.asarray(goal[:2], float)
         if _segment_distance(puck, hand, hand_goal) > R + 0.003:
             return _toward(hand_goal, hand, s["hand_step"])
-        away = hand - puck
-        side = np.array([-away[1], away[0]]) / max(np.linalg.norm(away), 1e-9)
+        away = (hand - puck) / max(np.linalg.norm(hand - puck), 1e-9)  # unit, puck -> hand
+        side = np.array([-away[1], away[0]])
         side *= np.sign(side @ (hand_goal - hand)) or 1.0  # round the puck on the goal's side
-        return _toward(puck + (R + 0.02) * (away / max(np.linalg.norm(away), 1e-9) + side), hand, s["hand_step"])
+        return _toward(puck + (R + 0.02) * (away + side), hand, s["hand_step"])
     u = (target - puck) / dist  # push direction
     n = np.array([-u[1], u[0]])
     along, side = (hand - puck) @ u, (hand - puck) @ n
