@@ -470,7 +470,7 @@ class GoalEnv:
         return self._read_velocity(self.data)
 
     # -- episode -------------------------------------------------------------------------------
-    def reset(self, seed=None, goal=None):
+    def reset(self, seed=None, goal=None, render=True):
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.set_state(self._initial_state(self.rng))
@@ -481,7 +481,7 @@ class GoalEnv:
             raise ValueError(f"{self.name}: goal must have shape ({self.goal_dim},), got {goal.shape}")
         self._goal = goal.copy()
         self._t = 0
-        obs = self._observe()
+        obs = self._observe(render)
         return obs, self._info(obs)
 
     def _check_action(self, action):
@@ -503,12 +503,13 @@ class GoalEnv:
         mujoco.mj_step(self.model, d, nstep=self.frame_skip)
         mujoco.mj_kinematics(self.model, d)  # mj_step leaves poses one sub-step stale; images need the new ones
 
-    def step(self, action):
+    def step(self, action, render=True):
+        """Gymnasium-style step; render=False leaves obs["image"] None (the state-based Oracle)."""
         if self._goal is None:
             raise RuntimeError("call reset() before step()")
         self._advance(self._check_action(action))
         self._t += 1
-        obs = self._observe()
+        obs = self._observe(render)
         info = self._info(obs)
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"]))
         truncated = self._t >= self.max_episode_steps  # a time limit, not a terminal state
