@@ -431,14 +431,32 @@ def render_free(fn):
     return fn
 
 
-def evaluate(env, agent, n_episodes, eval_seed, obs_key="state"):
-    """Deterministic policy on fixed goals (env.reset(seed=eval_seed + i)); last-step metrics."""
+ORACLE_GOALS = ("object", "state")
+
+
+def oracle_goal_index(env, goal="object"):
+    """Which part of the env's goal vector the Oracle is given and rewarded on.
+
+    "state": all of it, s_g = [hand, object] (DESIGN.md: reward -||s - s_g||). "object": only the
+    object part (env.object_index), reward -||object - object_g||, the quantity Table 1 scores.
+    With the hand in the goal our Oracle settles in the hand-only optimum on pusher and
+    pick-and-place (README, "The Oracle"); the reacher's goal is its object, so both are equal.
+    """
+    if goal not in ORACLE_GOALS:
+        raise ValueError(f"oracle goal must be one of {', '.join(ORACLE_GOALS)}; got {goal!r}")
+    return env.object_index if goal == "object" else np.arange(env.goal_dim)
+
+
+def evaluate(env, agent, n_episodes, eval_seed, obs_key="state", goal_index=None):
+    """Deterministic policy on fixed goals (env.reset(seed=eval_seed + i)); last-step metrics.
+    `goal_index` selects the part of the env goal the agent was trained on (None: all of it)."""
     dist, hand, success = [], [], []
     step_fn, reset_fn = render_free(env.step), render_free(env.reset)
     for i in range(n_episodes):
         obs, info = reset_fn(seed=eval_seed + i)
+        goal = obs["desired_goal"] if goal_index is None else obs["desired_goal"][goal_index]
         for _ in range(env.max_episode_steps):
-            a = agent.act(obs[obs_key], obs["desired_goal"])
+            a = agent.act(obs[obs_key], goal)
             obs, _, terminated, truncated, info = step_fn(a)
             if terminated or truncated:
                 break
@@ -450,8 +468,11 @@ def evaluate(env, agent, n_episodes, eval_seed, obs_key="state"):
 
 
 def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, eval_seed=10_000,
-                 goal_pool=10_000, log=print):
-    """State-based Oracle: TD3 + HER on (state, true goal) with reward -||ag - g|| (env.compute_reward).
+                 goal_pool=10_000, goal="object", explore_starts=0.5, log=print):
+    """State-based Oracle: TD3 + HER on (state, true goal) with reward -||ag - g|| (env.compute_reward)
+    on the part of the goal that `goal` selects (oracle_goal_index: "object" or the whole "state").
+    A share `explore_starts` of the training episodes starts from env.reset(explore=True), the rest
+    (and every evaluation episode) from the nominal reset.
 
     One epoch = `epoch_steps` env steps of collection (after each episode, `updates_per_step`
     gradient steps per env step, from the first full batch on, also during the uniform-random
@@ -465,9 +486,10 @@ def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, 
     rng = set_seed(cfg.seed)
     env = envs.make(env_name)
     step_fn, reset_fn = render_free(env.step), render_free(env.reset)
-    pool = np.stack([env.sample_goal(rng) for _ in range(goal_pool)]).astype(np.float32)
-    agent = TD3(env.state_dim, env.goal_dim, env.action_dim, cfg)
-    buf = HERBuffer(env.state_dim, env.goal_dim, env.action_dim, env.max_episode_steps,
+    gi = oracle_goal_index(env, goal)  # the goal part the Oracle sees and is rewarded on
+    pool = np.stack([env.sample_goal(rng)[gi] for _ in range(goal_pool)]).astype(np.float32)
+    agent = TD3(env.state_dim, len(gi), env.action_dim, cfg)
+    buf = HERBuffer(env.state_dim, len(gi), env.action_dim, env.max_episode_steps,
                     min(cfg.capacity, steps + env.max_episode_steps), env.compute_reward,
                     env_goal_sampler=lambda n, r: pool[r.integers(len(pool), size=n)],
                     fractions=cfg.fractions)
@@ -478,25 +500,25 @@ def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, 
     steps_epoch0, upd_epoch0, upd_time0 = 0, 0, 0.0
     while t_env < steps:
         # Collect one episode (uniform random actions for the first start_steps)
-        obs, _ = reset_fn(seed=int(rng.integers(2 ** 31)))
-        o, ag, acts, term = [obs["state"]], [obs["achieved_goal"]], [], []
-        goal = obs["desired_goal"]
+        obs, _ = reset_fn(seed=int(rng.integers(2 ** 31)), explore=bool(rng.random() < explore_starts))
+        o, ag, acts, term = [obs["state"]], [obs["achieved_goal"][gi]], [], []
+        g = obs["desired_goal"][gi]
         for _ in range(T):
             t0 = time.perf_counter()
             if t_env < cfg.start_steps:
                 a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
             else:
-                a = agent.explore(obs["state"], goal)
+                a = agent.explore(obs["state"], g)
             t1 = time.perf_counter()
             obs, _, terminated, truncated, _ = step_fn(a)  # obs = next_obs
             clock["act"] += t1 - t0
             clock["env"] += time.perf_counter() - t1
-            o.append(obs["state"]), ag.append(obs["achieved_goal"]), acts.append(a), term.append(terminated)
+            o.append(obs["state"]), ag.append(obs["achieved_goal"][gi]), acts.append(a), term.append(terminated)
             t_env += 1
             if terminated or truncated:
                 break
         # Only `terminated` is stored as done: the time-limit cut (truncated) bootstraps
-        buf.add_episode(np.stack(o), np.stack(ag), np.stack(acts), goal, terminated=term)
+        buf.add_episode(np.stack(o), np.stack(ag), np.stack(acts), g, terminated=term)
         # Gradient steps owed for this episode's env steps, once a full batch is stored
         t0 = time.perf_counter()
         if len(buf) >= cfg.batch_size:
@@ -510,7 +532,7 @@ def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, 
         if t_env // epoch_steps > epoch or t_env >= steps:
             epoch += 1
             t0 = time.perf_counter()
-            ev = evaluate(env, agent, eval_episodes, eval_seed)
+            ev = evaluate(env, agent, eval_episodes, eval_seed, goal_index=gi)
             clock["eval"] += time.perf_counter() - t0
             now = time.perf_counter()
             dt = now - t_epoch
@@ -529,7 +551,7 @@ def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, 
     for _ in range(50):
         env.render()
     render_s = (time.perf_counter() - t0) / 50 if step_fn == env.step else 0.0
-    final = {**history[-1], "env": env_name, "updates": n_upd, "wall_s": wall,
+    final = {**history[-1], "env": env_name, "oracle_goal": goal, "updates": n_upd, "wall_s": wall,
              "time_split": {k: v / wall for k, v in clock.items()},
              "ms_per_env_step": 1e3 * clock["env"] / t_env, "ms_render_per_step": 1e3 * render_s,
              "ms_per_update": 1e3 * clock["update"] / max(n_upd, 1)}
@@ -593,6 +615,10 @@ def config_from_args(argv=None):
     p.add_argument("--steps", type=int, default=20_000, help="env steps of training")
     p.add_argument("--epoch-steps", type=int, default=1000, help="env steps per epoch (one evaluation each)")
     p.add_argument("--eval-episodes", type=int, default=20, help="fixed evaluation goals per evaluation")
+    p.add_argument("--oracle-goal", choices=ORACLE_GOALS, default="object",
+                   help="the Oracle's goal: the object part of the env goal, or the whole state [hand, object]")
+    p.add_argument("--explore-starts", type=float, default=0.5,
+                   help="share of training episodes starting from env.reset(explore=True) (evaluation: nominal)")
     p.add_argument("--bench", action="store_true", help="print gradient updates/s at the configured sizes")
     p.add_argument("--returns", metavar="ENV", help="discounted return of a scripted and a hand-only policy "
                                                     "under the Oracle's reward (pusher/pickplace)")
@@ -623,12 +649,13 @@ def main(argv=None):
         print(f"TD3 updates/s (1 thread, hidden {cfg.hidden}, batch {cfg.batch_size}): {ups:.0f}")
         if not args.oracle:
             return
-    out = train_oracle(args.oracle, args.steps, cfg, epoch_steps=args.epoch_steps, eval_episodes=args.eval_episodes)
+    out = train_oracle(args.oracle, args.steps, cfg, epoch_steps=args.epoch_steps, eval_episodes=args.eval_episodes,
+                       goal=args.oracle_goal, explore_starts=args.explore_starts)
     fin = out["final"]
     split = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fin["time_split"].items())
     print(f"time: {split} of the wall time | env step {fin['ms_per_env_step']:.2f} ms (rendering "
           f"~{fin['ms_render_per_step']:.2f} ms of it) | update {fin['ms_per_update']:.2f} ms")
-    print(f"final | {args.oracle} | env steps {fin['env_steps']} | eval object distance {fin['object_distance']:.4f} "
+    print(f"final | {args.oracle} | goal {args.oracle_goal} | env steps {fin['env_steps']} | eval object distance {fin['object_distance']:.4f} "
           f"| hand {fin['hand_distance']:.4f} | success {fin['success']:.2f} | wall {fin['wall_s']:.0f} s")
 
 

@@ -41,6 +41,7 @@ SCENE = {
         state_names=("q1", "q2", "tip_x", "tip_y"),
         goal_names=("tip_x", "tip_y"),
         goal_index=(2, 3),
+        object_index=(0, 1),  # the object part of the goal vector (here the fingertip itself)
         action_dim=2,
         # Gymnasium Reacher-v5 uses links of 0.1 m and 0.11 m (to the fingertip); we take 0.12 / 0.10
         # so the elbow is visibly off-centre and the reachable annulus has a hole (r >= 0.07 m).
@@ -67,6 +68,7 @@ SCENE = {
         state_names=("hand_x", "hand_y", "puck_x", "puck_y"),
         goal_names=("hand_x", "hand_y", "puck_x", "puck_y"),
         goal_index=(0, 1, 2, 3),
+        object_index=(2, 3),  # the puck part of the goal vector
         action_dim=2,
         hand_step=0.02,  # multiworld SawyerPushAndReachXYEnv action_scale = 0.02 m
         # Hand target = clip(hand + hand_step * a, hand_low, hand_high): the puck-goal box grown by
@@ -106,6 +108,7 @@ SCENE = {
         state_names=("hand_x", "hand_y", "hand_z", "grip", "cube_x", "cube_y", "cube_z"),
         goal_names=("hand_x", "hand_y", "hand_z", "cube_x", "cube_y", "cube_z"),
         goal_index=(0, 1, 2, 4, 5, 6),
+        object_index=(3, 4, 5),  # the cube part of the goal vector
         action_dim=4,
         hand_step=0.02,  # as the pusher (multiworld's SawyerXYZEnv default: 0.01 m)
         # The hand reference point is the centre of the finger pads. Box: multiworld SawyerXYZEnv
@@ -362,6 +365,7 @@ class GoalEnv:
         self.dt = s["dt"]
         self.max_episode_steps = s["max_episode_steps"]
         self._goal_index = np.array(s["goal_index"])
+        self.object_index = np.array(s["object_index"])  # goal[object_index]: the object distance's part
         self._servo_box = self._servo_limits()  # (low, high, step) of the servo targets
         self.model = mujoco.MjModel.from_xml_string(self._xml(s))
         self.frame_skip = int(round(self.dt / self.model.opt.timestep))
@@ -470,10 +474,13 @@ class GoalEnv:
         return self._read_velocity(self.data)
 
     # -- episode -------------------------------------------------------------------------------
-    def reset(self, seed=None, goal=None, render=True):
+    def reset(self, seed=None, goal=None, render=True, explore=False):
+        """Nominal reset (multiworld's fixed reset plus a little noise); explore=True starts from
+        an exploration start instead (collect's: a random valid configuration, half of the time
+        with the hand next to the object), which only the Oracle's training episodes use."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
-        self.set_state(self._initial_state(self.rng))
+        self.set_state(_exploration_start(self, self.rng) if explore else self._initial_state(self.rng))
         if goal is None:
             goal = self.sample_goal(self.rng)
         goal = np.asarray(goal, dtype=np.float32)

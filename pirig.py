@@ -12,9 +12,10 @@ evaluation on fixed goal images every epoch. Methods (`METHODS`):
   skewfit  beta-VAE retrained online on replay frames drawn proportional to p^(x)^alpha, alpha = -1;
            exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
-  oracle   true states and goals (upper bound of the paper's Table 1).
+  oracle   true states, and the object part of the true goal (upper bound of the paper's Table 1).
 
-Rewards: latent methods -||z - z_g||_2 (RIG), Oracle -||s - s_g||_2. Evaluation metrics (shared
+Rewards: latent methods -||z - z_g||_2 (RIG), Oracle -||object - object_g||_2 (Config.oracle_goal;
+"state" gives DESIGN.md's -||s - s_g||_2, which stays in the hand-only optimum, README). Evaluation metrics (shared
 DESIGN.md): at the last step of each episode on fixed goals, object distance, hand distance,
 VAE distance ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image
 (multiworld's definition) and success. Beyond the paper, the goal validity rate: the share of a
@@ -39,7 +40,7 @@ import torch.nn as nn
 
 import envs
 import vae
-from agent import TD3, HERBuffer, TD3Config, set_seed
+from agent import TD3, HERBuffer, TD3Config, oracle_goal_index, set_seed
 
 METHODS = ("pirig", "rig", "skewfit", "ccrig", "oracle")
 LATENT_METHODS = METHODS[:4]
@@ -58,6 +59,7 @@ class Config:
     # stage 3: RL with imagined goals
     epochs: int = 30                 # RL epochs (paper: 300); one evaluation per epoch
     steps_per_epoch: int = 1000      # env steps per epoch
+    explore_starts: float = 0.5      # share of training episodes from env.reset(explore=True) (evaluation: nominal)
     n_candidates: int = 100          # N, candidates from p(z) per PI-RIG goal (Sec. 4.4 step 1)
     skew_alpha: float = -1.0         # alpha of Skew-Fit's weights p^(x)^alpha
     skew_K: int = 10                 # importance samples of Skew-Fit's p^(x)
@@ -69,6 +71,7 @@ class Config:
     eval_seed: int = 10_000          # seed of the evaluation goals, separate from training
     validity_goals: int = 1000       # imagined goals judged for the goal validity rate
     regressor_epochs: int = 8        # passes of the independent state regressor over the frames
+    oracle_goal: str = "object"      # the Oracle's goal: "object" part of the env goal, or the whole "state"
     seed: int = 0                    # seed of everything else
     cache_dir: str = ""              # where the per-(env, seed) dataset and regressor are cached ("" = none)
     td3: TD3Config = field(default_factory=TD3Config)  # the agent (agent.py)
@@ -294,13 +297,13 @@ def eval_seed_of(cfg, i):
     return cfg.eval_seed + 7919 * cfg.seed + i
 
 
-def eval_episode(env, method, agent, encode, goal, x_goal, seed, frames=None):
+def eval_episode(env, method, agent, encode, goal, x_goal, seed, frames=None, oracle_goal="object"):
     """One deterministic episode toward `goal` (goal image x_goal); returns the last obs, its
     info, and for latent methods (mu(x_T), z_g), else (None, None)."""
     obs, info = env.reset(seed=seed, goal=goal)
     x0 = obs["image"]  # the episode's first frame: CC-RIG's context (ignored by the others)
     if method == "oracle":
-        observe, z_g = (lambda o: o["state"]), obs["desired_goal"]
+        observe, z_g = (lambda o: o["state"]), obs["desired_goal"][oracle_goal_index(env, oracle_goal)]
     else:
         observe, z_g = (lambda o: encode(o["image"], x0)), encode(x_goal, x0)
     for _ in range(env.max_episode_steps):
@@ -318,7 +321,8 @@ def evaluate(env, method, agent, encode, eval_goals, cfg):
     """Stage 4: the paper's metrics at the last step of one episode per fixed goal (means)."""
     rows = []
     for i, (goal, x_g) in enumerate(zip(*eval_goals)):
-        obs, info, z_T, z_g = eval_episode(env, method, agent, encode, goal, x_g, eval_seed_of(cfg, i))
+        obs, info, z_T, z_g = eval_episode(env, method, agent, encode, goal, x_g, eval_seed_of(cfg, i),
+                                           oracle_goal=cfg.oracle_goal)
         rows.append(dict(object_distance=info["object_distance"], hand_distance=info["hand_distance"],
                          vae_distance=float("nan") if z_T is None else float(np.linalg.norm(z_T - z_g)),
                          image_distance=image_distance(obs["image"], x_g), success=float(info["success"])))
@@ -483,9 +487,10 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
 
     # Stage 3: RL in the method's goal space
     if method == "oracle":
-        obs_dim, goal_dim = env.state_dim, env.goal_dim
-        reward_fn = env.compute_reward
-        pool = np.stack([env.sample_goal(rng) for _ in range(10_000)]).astype(np.float32)
+        gi = oracle_goal_index(env, cfg.oracle_goal)  # the part of the true goal it is given
+        obs_dim, goal_dim = env.state_dim, len(gi)
+        reward_fn = env.compute_reward  # -||ag - g|| of the parts it is given
+        pool = np.stack([env.sample_goal(rng)[gi] for _ in range(10_000)]).astype(np.float32)
         env_goals = lambda n, r: pool[r.integers(len(pool), size=n)]  # noqa: E731
     else:
         obs_dim = goal_dim = model.latent_dim
@@ -510,16 +515,19 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         t_epoch, steps0 = time.time(), t_env
         n_episodes = -(-(epoch * cfg.steps_per_epoch - t_env) // H)
         seeds = rng.integers(2 ** 31, size=n_episodes)
+        # Training episodes start from an exploration start (hand next to the object, ...) with
+        # probability explore_starts, else from the nominal reset; every evaluation is nominal.
+        explore = rng.random(n_episodes) < cfg.explore_starts
         if method == "pirig":
             # Eq. (11) for all of this epoch's episodes in one batched RK4 rollout, each from its own
             # first frame (resets are seeded, so the frame is known before the episode runs)
-            starts = np.stack([env.reset(seed=int(sd))[0]["image"] for sd in seeds])
+            starts = np.stack([env.reset(seed=int(sd), explore=bool(ex))[0]["image"] for sd, ex in zip(seeds, explore)])
             pirig_goals = pirig_goal(model, encode(starts), cfg.n_candidates, H, rng, generator)
         for episode, seed in enumerate(seeds):
-            obs, _ = env.reset(seed=int(seed))
+            obs, _ = env.reset(seed=int(seed), explore=bool(explore[episode]))
             x0 = obs["image"]
             if method == "oracle":
-                s, goal = obs["state"], obs["desired_goal"]
+                s, goal = obs["state"], obs["desired_goal"][gi]
             else:
                 s = encode(x0, x0)
                 if method == "pirig":
@@ -531,7 +539,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
                     goal = encode(skew.goal_image())  # a replay frame drawn ~ p^(x)^alpha
                 else:  # rig (and skewfit before its first retrain): the prior
                     goal = prior_goal(model, generator)
-            o, ag, acts, imgs = [s], [obs["achieved_goal"] if method == "oracle" else s], [], [x0]
+            o, ag, acts, imgs = [s], [obs["achieved_goal"][gi] if method == "oracle" else s], [], [x0]
             for _ in range(H):
                 if t_env < cfg.td3.start_steps:
                     a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
@@ -540,7 +548,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
                 obs, _, terminated, truncated, _ = env.step(a)  # obs = next_obs
                 t_env += 1
                 if method == "oracle":
-                    o.append(obs["state"]), ag.append(obs["achieved_goal"])
+                    o.append(obs["state"]), ag.append(obs["achieved_goal"][gi])
                 else:
                     z = encode(obs["image"], x0)
                     o.append(z), ag.append(z), imgs.append(obs["image"])
@@ -605,6 +613,7 @@ def load_run(run_dir):
     with open(os.path.join(run_dir, "final.json")) as f:
         final = json.load(f)
     c = dict(final["config"])
+    c.setdefault("oracle_goal", "state")  # runs from before the field existed were given the whole state
     cfg = Config(**{**c, "td3": TD3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["td3"].items()})})
     env = envs.make(final["env"])
     method, model, encode = final["method"], None, None
@@ -618,7 +627,8 @@ def load_run(run_dir):
         dim = model.latent_dim
     else:
         dim = None
-    agent = TD3(dim or env.state_dim, dim or env.goal_dim, env.action_dim, cfg.td3)
+    goal_dim = dim or len(oracle_goal_index(env, cfg.oracle_goal))
+    agent = TD3(dim or env.state_dim, goal_dim, env.action_dim, cfg.td3)
     agent.load_state_dict(torch.load(os.path.join(run_dir, "agent.pt"), weights_only=False))
     return env, method, cfg, model, agent, encode
 
@@ -634,7 +644,7 @@ def watch(run_dir, n_goals=3, out=None):
     clips = []
     for i in range(min(n_goals, len(goals))):
         frames = []
-        eval_episode(env, method, agent, encode, goals[i], goal_images[i], eval_seed_of(cfg, i), frames)
+        eval_episode(env, method, agent, encode, goals[i], goal_images[i], eval_seed_of(cfg, i), frames, cfg.oracle_goal)
         clips += [(f, goal_images[i], i) for f in frames]
     fig, (ax_now, ax_goal) = plt.subplots(1, 2, figsize=(4, 2.2))
     ims = [ax.imshow(clips[0][k]) for ax, k in ((ax_now, 0), (ax_goal, 1))]

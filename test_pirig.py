@@ -87,6 +87,23 @@ def test_seeding_is_reproducible_and_render_goal_does_not_disturb(all_envs, name
 
 
 @pytest.mark.parametrize("name", envs.ENVS)
+def test_exploration_starts_are_valid_seeded_and_spread(all_envs, name):
+    """reset(explore=True): valid, reproducible per seed, spread over the workspace (the nominal
+    reset stays within its noise of one state), and on pusher / pick-and-place often with the
+    hand next to the object."""
+    env = all_envs[name]
+    nominal = np.stack([env.reset(seed=k, render=False)[0]["state"] for k in range(40)])
+    starts = np.stack([env.reset(seed=k, render=False, explore=True)[0]["state"] for k in range(40)])
+    assert np.array_equal(starts[3], env.reset(seed=3, render=False, explore=True)[0]["state"])
+    assert env.is_valid(starts).all()
+    assert starts.std(0).sum() > 5 * nominal.std(0).sum()
+    if name != "reacher":
+        k = env.goal_dim // 2  # hand = state[:k], object = goal[object_index] = state[-k:]
+        gap = np.linalg.norm(starts[:, :k] - starts[:, -k:], axis=1)
+        assert (gap < 0.08).mean() > 0.2
+
+
+@pytest.mark.parametrize("name", envs.ENVS)
 def test_compute_reward_equals_step_reward_and_relabelled(all_envs, name):
     env = all_envs[name]
     actions = np.random.default_rng(0).uniform(-1, 1, (6, env.action_dim))
@@ -220,6 +237,30 @@ def test_scripted_controller_solves_task(all_envs, name):
     assert successes >= 0.9 * n
     if name == "pickplace":
         assert lifted >= 3
+
+
+@pytest.mark.parametrize("name", envs.ENVS)
+def test_object_index_selects_what_the_object_distance_measures(all_envs, name):
+    """goal[object_index] is the part info["object_distance"] measures (the Oracle's goal)."""
+    env = all_envs[name]
+    obs, _ = env.reset(seed=3)
+    for a in np.random.default_rng(1).uniform(-1, 1, (5, env.action_dim)):
+        obs, _, _, _, info = env.step(a, render=False)
+        k = env.object_index
+        assert np.isclose(info["object_distance"], np.linalg.norm(obs["achieved_goal"][k] - obs["desired_goal"][k]))
+
+
+def test_object_oracle_is_given_and_rewarded_on_the_object_part_only():
+    env = envs.make("pusher")
+    assert list(agent.oracle_goal_index(env, "object")) == [2, 3]  # the puck of [hand, puck]
+    assert list(agent.oracle_goal_index(env, "state")) == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="object, state"):
+        agent.oracle_goal_index(env, "hand")
+    env.close()
+    out = agent.train_oracle("pusher", 300, agent.TD3Config(start_steps=100, batch_size=32), epoch_steps=300,
+                             eval_episodes=2, goal_pool=50, log=lambda s: None)
+    assert out["agent"].goal_dim == 2 and out["agent"].pi.net[0].in_features == 4 + 2  # [state, puck goal]
+    assert out["final"]["oracle_goal"] == "object"
 
 
 @pytest.mark.parametrize("name", ["pusher", "pickplace"])
