@@ -46,9 +46,11 @@ BUDGETS = {
     "quick": dict(n_collect=1000, vae_epochs=3, epochs=3, steps_per_epoch=250, eval_goals=5,
                   validity_goals=200, regressor_epochs=4, skew_retrain_every=1, skew_retrain_steps=20,
                   skew_pool=200, n_candidates=50, td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
-    # the largest comparison run in the first session (pusher, one seed): see README
+    # the largest comparison run so far (3 envs x 5 methods x 3 seeds): README, Results
     "medium": dict(n_collect=5000, vae_epochs=6, epochs=10, regressor_epochs=15),
-    "default": dict(),
+    # pirig.Config's defaults, with 100 RL epochs (100k env steps): where the Oracle has converged
+    # on all three envs (README, The Oracle; the pusher's needs ~85k steps)
+    "default": dict(epochs=100),
 }
 
 
@@ -269,6 +271,10 @@ def report(out):
         epochs = sorted({len(rows) for _, rows in sum((res[k] for k in res if k[0] == env_name), [])})
         steps = sorted({int(f["env_steps"]) for f, _ in sum((res[k] for k in res if k[0] == env_name), [])})
         lines += ["", f"Epochs per run: {epochs}; env steps per run: {steps}.", ""]
+        oracle_goals = {f.get("config", {}).get("oracle_goal", "state") for f, _ in res.get((env_name, "oracle"), [])}
+        if "object" in oracle_goals and env_name != "reacher":
+            lines += ["The Oracle is given the object part of the goal only (`oracle_goal = \"object\"`): "
+                      "its hand distance is not something it was asked to reach.", ""]
         curve = f"curves_{env_name}.png"
         plot_curves(res, env_name, os.path.join(out, curve))
         lines += [f"![learning curves {env_name}]({curve})", ""]
