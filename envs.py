@@ -1121,7 +1121,9 @@ def transition_stats(env, data):
 # CLI: --bench, --show
 # ----------------------------------------------------------------------------------------------
 def bench(names=ENVS, n=1000, blocks=10, log=print):
-    """Per env: step+render rate, step rate without rendering, bare Renderer.render() rate.
+    """Per env: step+render rate, step rate without rendering, bare Renderer.render() rate, and
+    the rate of the simulation steps + render alone (what step+render could reach with no Python
+    bookkeeping; its ratio to the bare rate is the ceiling of the step+render ratio).
 
     The three are measured in interleaved blocks and the median block rate is reported, so a
     change of machine load during the run does not bias the ratio. Rates are wall-clock; the
@@ -1151,22 +1153,29 @@ def bench(names=ENVS, n=1000, blocks=10, log=print):
             for _ in range(m):
                 renderer.render()
 
-        rates = {f: [] for f in (step_render, step_only, bare)}
+        def physics_render(i0):  # the floor of step+render: no action checks, state, reward or info
+            for i in range(i0, i0 + m):
+                env._advance(np.clip(actions[i], -1, 1))
+                renderer.update_scene(env.data, camera=env._camera)
+                renderer.render()
+
+        rates = {f: [] for f in (step_render, step_only, bare, physics_render)}
         cpu = {f: [] for f in rates}
         step_render(0)  # warm up
         for b in range(blocks):
             for f in rates:
-                if f is step_only:
+                if f in (step_only, physics_render):
                     env.reset(seed=b)
                 t0, c0 = time.perf_counter(), time.process_time()
                 f(b * m)
                 rates[f].append(m / (time.perf_counter() - t0))
                 cpu[f].append(m / max(time.process_time() - c0, 1e-9))
-        with_render, no_render, bare_rate = (float(np.median(r)) for r in rates.values())
+        with_render, no_render, bare_rate, floor = (float(np.median(r)) for r in rates.values())
         cpu_ratio = np.median(cpu[step_render]) / np.median(cpu[bare])
         rows[name] = (with_render, no_render, bare_rate, cpu_ratio)
         log(f"{name:9s}  step+render {with_render:7.0f}/s  step only {no_render:7.0f}/s  "
-            f"bare render {bare_rate:7.0f}/s  ratio {with_render / bare_rate:.2f} (CPU time: {cpu_ratio:.2f})")
+            f"bare render {bare_rate:7.0f}/s  ratio {with_render / bare_rate:.2f} (CPU time: {cpu_ratio:.2f}; "
+            f"physics + render alone: {floor / bare_rate:.2f})")
         env.close()
     return rows
 
