@@ -655,8 +655,9 @@ def main(argv=None):
     split = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fin["time_split"].items())
     print(f"time: {split} of the wall time | env step {fin['ms_per_env_step']:.2f} ms (rendering "
           f"~{fin['ms_render_per_step']:.2f} ms of it) | update {fin['ms_per_update']:.2f} ms")
-    print(f"final | {args.oracle} | goal {args.oracle_goal} | env steps {fin['env_steps']} | eval object distance {fin['object_distance']:.4f} "
-          f"| hand {fin['hand_distance']:.4f} | success {fin['success']:.2f} | wall {fin['wall_s']:.0f} s")
+    print(f"final | {args.oracle} | goal {args.oracle_goal} | env steps {fin['env_steps']} | "
+          f"eval object distance {fin['object_distance']:.4f} | hand {fin['hand_distance']:.4f} | "
+          f"success {fin['success']:.2f} | wall {fin['wall_s']:.0f} s")
 
 
 if __name__ == "__main__":

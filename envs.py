@@ -477,7 +477,8 @@ class GoalEnv:
     def reset(self, seed=None, goal=None, render=True, explore=False):
         """Nominal reset (multiworld's fixed reset plus a little noise); explore=True starts from
         an exploration start instead (collect's: a random valid configuration, half of the time
-        with the hand next to the object), which only the Oracle's training episodes use."""
+        with the hand next to the object), which a share of every method's training episodes use
+        (pirig.Config.explore_starts); evaluation episodes always start nominal."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.set_state(_exploration_start(self, self.rng) if explore else self._initial_state(self.rng))

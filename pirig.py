@@ -15,9 +15,10 @@ evaluation on fixed goal images every epoch. Methods (`METHODS`):
   oracle   true states, and the object part of the true goal (upper bound of the paper's Table 1).
 
 Rewards: latent methods -||z - z_g||_2 (RIG), Oracle -||object - object_g||_2 (Config.oracle_goal;
-"state" gives DESIGN.md's -||s - s_g||_2, which stays in the hand-only optimum, README). Evaluation metrics (shared
-DESIGN.md): at the last step of each episode on fixed goals, object distance, hand distance,
-VAE distance ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image
+"state" gives DESIGN.md's -||s - s_g||_2, which stays in the hand-only optimum: README).
+Training episodes start from env.reset(explore=True) with probability Config.explore_starts.
+Evaluation metrics (shared DESIGN.md): at the last step of each episode on fixed goals, object
+distance, hand distance, VAE distance ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image
 (multiworld's definition) and success. Beyond the paper, the goal validity rate: the share of a
 method's imagined goals (decoded images) whose state, read by an independent state regressor
 trained on real frames, the environment's exact `is_valid` accepts.
@@ -521,7 +522,8 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         if method == "pirig":
             # Eq. (11) for all of this epoch's episodes in one batched RK4 rollout, each from its own
             # first frame (resets are seeded, so the frame is known before the episode runs)
-            starts = np.stack([env.reset(seed=int(sd), explore=bool(ex))[0]["image"] for sd, ex in zip(seeds, explore)])
+            starts = np.stack([env.reset(seed=int(sd), explore=bool(ex))[0]["image"]
+                               for sd, ex in zip(seeds, explore)])
             pirig_goals = pirig_goal(model, encode(starts), cfg.n_candidates, H, rng, generator)
         for episode, seed in enumerate(seeds):
             obs, _ = env.reset(seed=int(seed), explore=bool(explore[episode]))
