@@ -49,7 +49,8 @@ BUDGETS = {
     # the largest comparison run so far (3 envs x 5 methods x 3 seeds): README, Results
     "medium": dict(n_collect=5000, vae_epochs=6, epochs=10, regressor_epochs=15),
     # pirig.Config's defaults, with 100 RL epochs (100k env steps, where the Oracle has converged
-    # on all three envs: README, The Oracle) and 8 VAE epochs, so that the estimate stays < 8 h
+    # on all three envs, pick-and-place not on every seed: README, The Oracle) and 8 VAE epochs,
+    # so that the time estimate stays < 8 h
     "default": dict(epochs=100, vae_epochs=8),
 }
 
