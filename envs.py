@@ -366,6 +366,9 @@ class GoalEnv:
         self.max_episode_steps = s["max_episode_steps"]
         self._goal_index = np.array(s["goal_index"])
         self.object_index = np.array(s["object_index"])  # goal[object_index]: the object distance's part
+        # the rest of the goal is the hand; the reacher's goal is its fingertip, both at once
+        rest = np.setdiff1d(np.arange(self.goal_dim), self.object_index)
+        self._hand_index = rest if len(rest) else self.object_index
         self._servo_box = self._servo_limits()  # (low, high, step) of the servo targets
         self.model = mujoco.MjModel.from_xml_string(self._xml(s))
         self.frame_skip = int(round(self.dt / self.model.opt.timestep))
@@ -528,6 +531,11 @@ class GoalEnv:
         return {"image": self.render() if render else None, "state": state,
                 "achieved_goal": state[self._goal_index], "desired_goal": self._goal.copy()}
 
+    def _distances(self, ag, dg):
+        """(object distance, hand distance) of an achieved goal from a desired one."""
+        d = ag - dg
+        return _norm(d[self.object_index]), _norm(d[self._hand_index])
+
     def _info(self, obs):
         obj, hand = self._distances(obs["achieved_goal"], obs["desired_goal"])
         return {"object_distance": float(obj), "hand_distance": float(hand),
@@ -642,10 +650,6 @@ class Reacher(GoalEnv):
         tip_dot = (-l1 * s1 * w1 - l2 * s12 * (w1 + w2), l1 * c1 * w1 + l2 * c12 * (w1 + w2))
         return np.array([w1, w2, *tip_dot], dtype=np.float32)
 
-    def _distances(self, ag, dg):
-        dist = _norm(ag - dg)
-        return dist, dist  # the fingertip is both the hand and the object
-
     def _violations(self, s):
         (lo1, hi1), (lo2, hi2) = self.scene["joint_range"]
         tip, tol = self.fk(s[:, :2])[1], self.scene["joint_tol"]
@@ -718,9 +722,6 @@ class Pusher(GoalEnv):
 
     def _read_velocity(self, d):
         return d.qvel[:4].astype(np.float32)
-
-    def _distances(self, ag, dg):
-        return _norm(ag[2:] - dg[2:]), _norm(ag[:2] - dg[:2])
 
     def _puck_box(self):
         s, r = self.scene, self.scene["puck_radius"]
@@ -805,9 +806,6 @@ class PickPlace(GoalEnv):
     def _read_velocity(self, d):
         v = d.qvel
         return np.array([v[0], v[1], v[2], v[4] - v[3], v[5], v[6], v[7]], dtype=np.float32)
-
-    def _distances(self, ag, dg):
-        return _norm(ag[3:] - dg[3:]), _norm(ag[:3] - dg[:3])
 
     def _parts(self, s):
         """Centres (N, 3) and half sizes of the pads and the palm for states s (N, 7)."""

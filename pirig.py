@@ -18,8 +18,8 @@ Rewards: latent methods -||z - z_g||_2 (RIG), Oracle -||object - object_g||_2 (C
 "state" gives DESIGN.md's -||s - s_g||_2, which stays in the hand-only optimum: README).
 Training episodes start from env.reset(explore=True) with probability Config.explore_starts.
 Evaluation metrics (shared DESIGN.md): at the last step of each episode on fixed goals, object
-distance, hand distance, VAE distance ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image
-(multiworld's definition) and success. Beyond the paper, the goal validity rate: the share of a
+distance, hand distance, VAE distance ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the
+flattened [0, 1] image (multiworld's definition) and success. Beyond the paper, the goal validity rate: the share of a
 method's imagined goals (decoded images) whose state, read by an independent state regressor
 trained on real frames, the environment's exact `is_valid` accepts.
 

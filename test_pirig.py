@@ -241,13 +241,19 @@ def test_scripted_controller_solves_task(all_envs, name):
 
 @pytest.mark.parametrize("name", envs.ENVS)
 def test_object_index_selects_what_the_object_distance_measures(all_envs, name):
-    """goal[object_index] is the part info["object_distance"] measures (the Oracle's goal)."""
+    """goal[object_index] names the object (fingertip / puck / cube) and is the part
+    info["object_distance"] measures (the Oracle's goal); the hand distance is the rest."""
     env = all_envs[name]
+    obj = {"reacher": "tip", "pusher": "puck", "pickplace": "cube"}[name]
+    names = envs.SCENE[name]["goal_names"]
+    assert [n for n in names if n.startswith(obj)] == [names[i] for i in env.object_index]
     obs, _ = env.reset(seed=3)
     for a in np.random.default_rng(1).uniform(-1, 1, (5, env.action_dim)):
         obs, _, _, _, info = env.step(a, render=False)
         k = env.object_index
         assert np.isclose(info["object_distance"], np.linalg.norm(obs["achieved_goal"][k] - obs["desired_goal"][k]))
+        h = [i for i, n in enumerate(names) if not n.startswith(obj)] or list(k)
+        assert np.isclose(info["hand_distance"], np.linalg.norm(obs["achieved_goal"][h] - obs["desired_goal"][h]))
 
 
 def test_object_oracle_is_given_and_rewarded_on_the_object_part_only():
