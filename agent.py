@@ -70,6 +70,7 @@ class TD3Config:
     policy_delay: int = arg(2, "critic updates per actor and target update (TD3)")
     target_noise: float = arg(0.2, "std of the target policy smoothing noise (TD3)")
     noise_clip: float = arg(0.5, "the smoothing noise is clipped to +-noise_clip (TD3)")
+    q_max: float = arg(None, "cap of the TD3 target (0: rewards are -distance <= 0; HER clips to [-1/(1-gamma), 0])")
     action_l2: float = arg(0.0, "weight of mean(a^2) in the actor loss (HER baselines: 1.0)")
     normalize: bool = arg(True, "running mean/std normalisation of obs and goal, clipped (HER)")
     norm_clip: float = arg(100.0, "normalised inputs are clipped to +-norm_clip (HER: 5, see Normalizer)")
@@ -160,7 +161,7 @@ class Normalizer(nn.Module):
 
 # --------------------------------------------------------------------------- TD3 math
 def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip,
-               eps=None):
+               eps=None, q_max=None):
     """TD3's target for Eq. (2): r + gamma (1 - d) min_i Q_targ_i(s', g, a'~).
 
     a'~ = clip(pi_targ(s', g) + clip(target_noise * eps, +-noise_clip), -1, 1) with
@@ -169,6 +170,8 @@ def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_no
     max_a' Q(s', a', g) of Eq. (2).
     `done` is the TRUE terminal only: a time-limit cut must bootstrap (done = 0).
     `eps` may be given (tests); otherwise it is drawn with torch's global generator.
+    `q_max` (if given) caps the target: every reward here is -distance <= 0, so no return exceeds 0
+    (HER clips its targets to the range of possible returns the same way).
     """
     with torch.no_grad():
         a_targ = pi_targ(next_x)
@@ -179,10 +182,12 @@ def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_no
         a2 = (a_targ + epsilon).clamp(-1.0, 1.0)
         # Clipped double-Q: the smaller of the twin target critics
         q_pi_targ = torch.min(q1_targ(next_x, a2), q2_targ(next_x, a2))
-        return reward + gamma * (1.0 - done) * q_pi_targ
+        backup = reward + gamma * (1.0 - done) * q_pi_targ
+        return backup if q_max is None else backup.clamp(max=q_max)
 
 
-def critic_loss(batch, q1, q2, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None):
+def critic_loss(batch, q1, q2, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None,
+                q_max=None):
     """L_Q of Eq. (2) for both critics: mean (Q_i(s, a, g) - backup)^2, i = 1, 2 (TD3).
 
     `batch` holds torch tensors obs (B, O), goal (B, G), action (B, A), reward (B,),
@@ -191,7 +196,7 @@ def critic_loss(batch, q1, q2, pi_targ, q1_targ, q2_targ, gamma, target_noise, n
     x = torch.cat([batch["obs"], batch["goal"]], dim=-1)            # (B, O+G)
     next_x = torch.cat([batch["next_obs"], batch["goal"]], dim=-1)  # (B, O+G)
     backup = td3_backup(next_x, batch["reward"], batch["done"], pi_targ, q1_targ, q2_targ,
-                        gamma, target_noise, noise_clip, eps)
+                        gamma, target_noise, noise_clip, eps, q_max)
     q1_val, q2_val = q1(x, batch["action"]), q2(x, batch["action"])
     loss_q1 = ((q1_val - backup) ** 2).mean()
     loss_q2 = ((q2_val - backup) ** 2).mean()
@@ -274,7 +279,7 @@ class TD3:
         b["goal"] = self.goal_norm(b["goal"])
         # Critic step on Eq. (2) with the clipped double-Q target
         loss_q, info_q = critic_loss(b, self.q1, self.q2, self.pi_targ, self.q1_targ, self.q2_targ,
-                                     cfg.gamma, cfg.target_noise, cfg.noise_clip)
+                                     cfg.gamma, cfg.target_noise, cfg.noise_clip, q_max=cfg.q_max)
         self.q_opt.zero_grad(set_to_none=True)
         loss_q.backward()
         self.q_opt.step()
@@ -629,7 +634,7 @@ def config_from_args(argv=None):
         elif isinstance(f.default, tuple):
             kw.update(type=type(f.default[0]), nargs=len(f.default) if f.name == "fractions" else "+")
         else:
-            kw["type"] = type(f.default)
+            kw["type"] = float if f.default is None else type(f.default)  # q_max: None = no cap
         p.add_argument("--" + f.name.replace("_", "-"), **kw)
     args = p.parse_args(argv)
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TD3Config)}

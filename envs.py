@@ -120,7 +120,12 @@ SCENE = {
         # shoot off): the cube centre stays in [table_low + cube_half, table_high - cube_half].
         table_low=(-0.25, 0.4),
         table_high=(0.25, 0.8),
-        wall_height=0.04,
+        wall_height=0.04,  # the walls one sees; they collide up to enclosure_height
+        # A cube dropped from the hand box while the hand moves flies over a 4 cm wall and then
+        # falls forever (the floor is only a backdrop); one such episode put a cube 12 m away and
+        # wrecked an Oracle's critic. So the walls collide up to a lid at enclosure_height, drawn
+        # in geom group 3, which mujoco.Renderer does not show: the images are unchanged.
+        enclosure_height=0.4,
         table_z=0.0,
         cube_half=0.02,  # multiworld pick-and-place: the object rests at z = 0.02
         cube_mass=0.064,  # 0.04 m cube of density 1000 kg/m^3
@@ -291,11 +296,18 @@ def _pickplace_xml(s):
     # (contype 2) touch only the cube (the hand box keeps the pads 5 mm above the table).
     friction = f'condim="3" friction="{mu} 0.005 0.0001"'
     contact = f'contype="1" conaffinity="1" {friction}'
-    walls = "\n".join(
-        f'    <geom name="wall{i}" type="box" pos="{_f(p)}" size="{_f(sz)}" contype="2" {friction} rgba="{_WALL}"/>'
-        for i, (p, sz) in enumerate([
-            ((tx0 - t, cy, wh), (t, hy + 2 * t, wh)), ((tx1 + t, cy, wh), (t, hy + 2 * t, wh)),
-            ((cx, ty0 - t, wh), (hx, t, wh)), ((cx, ty1 + t, wh), (hx, t, wh))]))
+    def wall_boxes(half_z):  # (centre, half size) of the four walls, half_z high each
+        return [((tx0 - t, cy, half_z), (t, hy + 2 * t, half_z)), ((tx1 + t, cy, half_z), (t, hy + 2 * t, half_z)),
+                ((cx, ty0 - t, half_z), (hx, t, half_z)), ((cx, ty1 + t, half_z), (hx, t, half_z))]
+    eh = s["enclosure_height"] / 2
+    walls = "\n".join(  # drawn, no contacts
+        [f'    <geom name="wall{i}" type="box" pos="{_f(p)}" size="{_f(sz)}" rgba="{_WALL}"/>'
+         for i, (p, sz) in enumerate(wall_boxes(wh))]
+        # collide with the cube, not drawn (group 3)
+        + [f'    <geom name="enclosure{i}" type="box" pos="{_f(p)}" size="{_f(sz)}" contype="2" {friction} group="3"/>'
+           for i, (p, sz) in enumerate(wall_boxes(eh))]
+        + [f'    <geom name="lid" type="box" pos="{cx} {cy} {2 * eh + t}" size="{hx + 2 * t} {hy + 2 * t} {t}" '
+           f'contype="2" {friction} group="3"/>'])
     return f"""
 <mujoco model="pickplace">
   <!-- Euler (see pusher); elliptic friction cone and impratio 10 as MuJoCo advises for grasping -->

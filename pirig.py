@@ -259,8 +259,15 @@ class SkewFit:
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
 
     def retrain(self, buffer, encode):
-        """Score, fit the VAE to frames drawn proportional to p^(x)^alpha, refresh the buffer's latents."""
-        self.score(buffer)
+        """Fit the VAE to frames drawn proportional to p^(x)^alpha, then score a fresh pool with the
+        retrained model and refresh the buffer's latents.
+
+        The training draws use the weights of the last scoring (the first retrain scores first), as
+        rlkit's online VAE trains on the priorities of its last latent refresh: one scoring per
+        retrain, not two (at 1000 frames x K = 10 a scoring is ~10 s on one core).
+        """
+        if self.pool is None:
+            self.score(buffer)
         self.model.train()
         for _ in range(self.cfg.skew_retrain_steps):
             i = self.rng.choice(len(self.pool), self.cfg.vae_batch, p=self.weights)
@@ -269,7 +276,7 @@ class SkewFit:
             loss.backward()
             self.opt.step()
         self.model.eval()
-        self.score(buffer)  # weights of the retrained model
+        self.score(buffer)  # weights of the retrained model: goals now, training data next time
         buffer.relabel_all(encode)
 
     def goal_image(self):

@@ -201,6 +201,34 @@ def test_is_valid_rejects_hand_made_invalid_states(all_envs):
     assert all(x.shape == (6,) and np.all(x >= 0) for x in v.values())
 
 
+def test_pickplace_enclosure_keeps_a_thrown_cube_on_the_table_and_is_not_drawn():
+    env = envs.make("pickplace")
+    s = env.scene
+    (x0, y0), (x1, y1) = s["table_low"], s["table_high"]
+    # a cube let go at the top of the hand box, flying at 2 m/s toward a wall and up: it would
+    # clear the 4 cm wall (and then fall forever) without the invisible enclosure
+    state = np.array([-0.1, 0.5, 0.25, s["grip_range"][1], 0.0, 0.7, 0.2], np.float32)
+    for v in [(0.0, 2.0, 1.0), (2.0, 0.0, 2.0), (0.0, 0.0, 4.0)]:
+        env.reset(seed=0)
+        env.set_state(state)
+        env.data.qvel[5:8] = v
+        cubes = np.array([env.step(np.zeros(4), render=False)[0]["state"][4:7] for _ in range(50)])
+        h = s["cube_half"] + s["contact_tol"]
+        assert np.all(cubes[:, 0] >= x0 + h - 0.01) and np.all(cubes[:, 0] <= x1 - h + 0.01)
+        assert np.all(cubes[:, 1] >= y0 + h - 0.01) and np.all(cubes[:, 1] <= y1 - h + 0.01)
+        assert np.all(cubes[:, 2] < s["enclosure_height"]) and cubes[-1, 2] == pytest.approx(s["cube_half"], abs=0.005)
+    # the enclosure is in geom group 3, which the renderer leaves out: moving it away changes no pixel
+    ids = [i for i in range(env.model.ngeom) if (env.model.geom(i).name or "").startswith(("enclosure", "lid"))]
+    assert len(ids) == 5 and all(env.model.geom_group[i] == 3 for i in ids)
+    shown = env.render(state)
+    env.model.geom_pos[ids] += 100.0
+    assert np.array_equal(env.render(state), shown)
+    env.model.geom_pos[ids] -= 100.0
+    env.model.geom_group[ids] = 0  # drawn, the lid would hide the scene: the comparison can fail
+    assert not np.array_equal(env.render(state), shown)
+    env.close()
+
+
 @pytest.mark.parametrize("name,part,colour", [("reacher", "tip", "green"), ("pusher", "puck", "red"),
                                               ("pickplace", "cube", "red")])
 def test_camera_matrix_projects_to_rendered_centroid(all_envs, name, part, colour):
@@ -854,6 +882,9 @@ def test_critic_target_hand_computed():
     # Row 1 again with a smaller clip: noise 0.2*10 clipped to 0.1 -> a' = 0.8; Q1' = 4.6, Q2' = 5.2
     _, info = agent.critic_loss(b, q1, q2, pi_targ, q1_targ, q2_targ, 0.9, 0.2, 0.1, eps)
     assert info["backup"][1].item() == pytest.approx(-2 + 0.9 * 4.6, abs=1e-6)
+    # q_max = 0.5 caps rows 0 and 1 (0.44 stays, 2.5 -> 0.5), the terminal row is below it
+    _, info = agent.critic_loss(b, q1, q2, pi_targ, q1_targ, q2_targ, 0.9, 0.2, 0.5, eps, q_max=0.5)
+    assert torch.allclose(info["backup"], torch.tensor([0.44, 0.5, -1.0]), atol=1e-6)
 
 
 def test_time_limit_truncation_bootstraps():
