@@ -296,6 +296,7 @@ def _pickplace_xml(s):
     # (contype 2) touch only the cube (the hand box keeps the pads 5 mm above the table).
     friction = f'condim="3" friction="{mu} 0.005 0.0001"'
     contact = f'contype="1" conaffinity="1" {friction}'
+
     def wall_boxes(half_z):  # (centre, half size) of the four walls, half_z high each
         return [((tx0 - t, cy, half_z), (t, hy + 2 * t, half_z)), ((tx1 + t, cy, half_z), (t, hy + 2 * t, half_z)),
                 ((cx, ty0 - t, half_z), (hx, t, half_z)), ((cx, ty1 + t, half_z), (hx, t, half_z))]

@@ -300,6 +300,10 @@ def report(out):
     lines += ["", "## Wall time per run (s)", "", "| env | method | mean wall s |", "|---|---|---|"]
     for (env_name, method), runs in sorted(res.items()):
         lines.append(f"| {env_name} | {method} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |")
+    total = sum(f["wall_s"] for runs in res.values() for f, _ in runs)
+    n_runs = sum(len(runs) for runs in res.values())
+    lines += ["", f"Sum over the {n_runs} runs: {total:.0f} s ({total / 3600:.2f} h of one core each; the "
+              "collection and judge of each (env, seed), run before them, are not included)."]
     pirig.write_atomic(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     return os.path.join(out, "report.md")
 

@@ -1256,3 +1256,4 @@ def test_report_only_on_another_folder(tmp_path):
     run_all.main(["--report-only", "--out", str(tmp_path / "elsewhere")])
     report = (tmp_path / "elsewhere" / "report.md").read_text()
     assert "| Oracle | 1 |" in report and "0.050" in report
+    assert "Sum over the 1 runs: 5 s" in report  # the wall time of final.json
