@@ -882,7 +882,7 @@ def test_critic_target_hand_computed():
     # Row 1 again with a smaller clip: noise 0.2*10 clipped to 0.1 -> a' = 0.8; Q1' = 4.6, Q2' = 5.2
     _, info = agent.critic_loss(b, q1, q2, pi_targ, q1_targ, q2_targ, 0.9, 0.2, 0.1, eps)
     assert info["backup"][1].item() == pytest.approx(-2 + 0.9 * 4.6, abs=1e-6)
-    # q_max = 0.5 caps rows 0 and 1 (0.44 stays, 2.5 -> 0.5), the terminal row is below it
+    # q_max = 0.5 caps row 1 only (2.5 -> 0.5); rows 0 (0.44) and 2 (the terminal, -1) are below it
     _, info = agent.critic_loss(b, q1, q2, pi_targ, q1_targ, q2_targ, 0.9, 0.2, 0.5, eps, q_max=0.5)
     assert torch.allclose(info["backup"], torch.tensor([0.44, 0.5, -1.0]), atol=1e-6)
 
