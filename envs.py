@@ -1137,7 +1137,7 @@ def bench(names=ENVS, n=1000, blocks=10, log=print):
     the rate of the simulation steps + render alone (what step+render could reach with no Python
     bookkeeping; its ratio to the bare rate is the ceiling of the step+render ratio).
 
-    The three are measured in interleaved blocks and the median block rate is reported, so a
+    The four are measured in interleaved blocks and the median block rate is reported, so a
     change of machine load during the run does not bias the ratio. Rates are wall-clock; the
     ratio is also given in CPU time of this process (rendering runs in the calling thread with
     LP_NUM_THREADS=0), which other processes on a shared machine disturb less.

@@ -208,12 +208,12 @@ def test_pickplace_enclosure_keeps_a_thrown_cube_on_the_table_and_is_not_drawn()
     # a cube let go at the top of the hand box, flying at 2 m/s toward a wall and up: it would
     # clear the 4 cm wall (and then fall forever) without the invisible enclosure
     state = np.array([-0.1, 0.5, 0.25, s["grip_range"][1], 0.0, 0.7, 0.2], np.float32)
+    h = s["cube_half"] + s["contact_tol"]
     for v in [(0.0, 2.0, 1.0), (2.0, 0.0, 2.0), (0.0, 0.0, 4.0)]:
         env.reset(seed=0)
         env.set_state(state)
         env.data.qvel[5:8] = v
         cubes = np.array([env.step(np.zeros(4), render=False)[0]["state"][4:7] for _ in range(50)])
-        h = s["cube_half"] + s["contact_tol"]
         assert np.all(cubes[:, 0] >= x0 + h - 0.01) and np.all(cubes[:, 0] <= x1 - h + 0.01)
         assert np.all(cubes[:, 1] >= y0 + h - 0.01) and np.all(cubes[:, 1] <= y1 - h + 0.01)
         assert np.all(cubes[:, 2] < s["enclosure_height"]) and cubes[-1, 2] == pytest.approx(s["cube_half"], abs=0.005)
