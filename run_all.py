@@ -43,8 +43,10 @@ ENV_LABEL = {"pusher": "Pusher", "reacher": "Reacher", "pickplace": "Pick-and-Pl
 
 # Budgets: overrides of pirig.Config (and of its TD3Config under "td3")
 BUDGETS = {
-    "quick": dict(n_collect=1000, vae_epochs=3, epochs=3, steps_per_epoch=250, eval_goals=5,
-                  validity_goals=200, regressor_epochs=4, skew_retrain_every=1, skew_retrain_steps=20,
+    # every stage once, in minutes: the VAEs are ~half the CPU time, Skew-Fit's retrain (scoring
+    # + re-encoding) most of the rest of its run, so 2 VAE epochs and one retrain (after epoch 2)
+    "quick": dict(n_collect=1000, vae_epochs=2, epochs=3, steps_per_epoch=250, eval_goals=5,
+                  validity_goals=200, regressor_epochs=4, skew_retrain_every=2, skew_retrain_steps=20,
                   skew_pool=200, n_candidates=50, td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
     # the largest comparison run so far (3 envs x 5 methods x 3 seeds): README, Results
     "medium": dict(n_collect=5000, vae_epochs=6, epochs=10, regressor_epochs=15),
