@@ -9,7 +9,6 @@ import dataclasses
 import json
 import math
 import os
-import time
 
 import numpy as np
 import pytest
@@ -1017,8 +1016,8 @@ def _eval_point(td3, goals, seed):
 
 
 def test_td3_her_learns_point_reaching_fast():
-    """TD3 + HER cuts the final distance >= 5x within 3000 env steps (seeded, a few seconds)."""
-    t0 = time.perf_counter()
+    """TD3 + HER cuts the final distance >= 5x within 3000 env steps (seeded; its speed is
+    `python agent.py --bench`'s business, not a timed assertion on a shared machine)."""
     cfg = agent.TD3Config(hidden=(64, 64), batch_size=128, start_steps=400, seed=0)
     rng = agent.set_seed(0)
     env = PointReach(rng)
@@ -1042,7 +1041,6 @@ def test_td3_her_learns_point_reaching_fast():
                 td3.update(buf.sample(cfg.batch_size, rng))
     d_after = _eval_point(td3, eval_goals, seed=7)
     assert d_after * 5 <= d_before, (d_before, d_after)
-    assert time.perf_counter() - t0 < 30
 
 
 # ==============================================================================================
