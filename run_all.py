@@ -286,11 +286,15 @@ def report(out):
     plot_validity(res, os.path.join(out, "goal_validity.png"))
     lines += ["![goal validity](goal_validity.png)", ""]
     for env_name in env_names:
-        judged = [f for k in res if k[0] == env_name for f, _ in res[k] if f.get("regressor_error")]
-        if judged:
-            lines.append(f"- {ENV_LABEL[env_name]} judge: held-out mean abs. error " +
-                         ", ".join(f"{n} {v:.4f}" for n, v in judged[0]["regressor_error"].items()) +
-                         f"; valid REAL frames it judges valid: {judged[0]['judge_real_valid_rate']:.2f} "
+        # each (env, seed) trains its own judge, which all methods of that seed share
+        judges = {}
+        for f, _ in sum((res[k] for k in res if k[0] == env_name), []):
+            if f.get("regressor_error"):
+                judges.setdefault(f["seed"], f)
+        for seed, f in sorted(judges.items()):
+            lines.append(f"- {ENV_LABEL[env_name]} judge, seed {seed}: held-out mean abs. error " +
+                         ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()) +
+                         f"; valid REAL frames it judges valid: {f['judge_real_valid_rate']:.2f} "
                          "(the ceiling of any method's rate under this judge)")
     lines += ["", "Imagined-goal grids (seed of the first finished run; green = valid, red = invalid):", ""]
     for (env_name, method), runs in sorted(res.items()):

@@ -1255,3 +1255,20 @@ def test_report_only_on_another_folder(tmp_path):
     report = (tmp_path / "elsewhere" / "report.md").read_text()
     assert "| Oracle | 1 |" in report and "0.050" in report
     assert "Sum over the 1 runs: 5 s" in report  # the wall time of final.json
+
+
+def test_report_lists_the_judge_of_every_seed(tmp_path):
+    # two hand-made RIG runs whose seeds trained different judges: each judge's ceiling is reported
+    rows = [dict(epoch=1, env_steps=100, object_distance=0.1, hand_distance=0.1, vae_distance=1.0,
+                 image_distance=1.0, success=0.0, steps_per_s=1.0, wall_s=1.0)]
+    for seed, ceiling in ((0, 0.31), (1, 0.77)):
+        d = tmp_path / "pusher" / "rig" / f"seed{seed}"
+        d.mkdir(parents=True)
+        pirig.write_csv_atomic(str(d / "progress.csv"), rows)
+        (d / "final.json").write_text(json.dumps(dict(rows[-1], env="pusher", method="rig", seed=seed,
+                                                      goal_validity_rate=0.1, regressor_error=dict(puck_x=0.003),
+                                                      judge_real_valid_rate=ceiling, eval_goals=[])))
+    run_all.main(["--report-only", "--out", str(tmp_path)])
+    report = (tmp_path / "report.md").read_text()
+    assert "Pusher judge, seed 0:" in report and "judges valid: 0.31" in report
+    assert "Pusher judge, seed 1:" in report and "judges valid: 0.77" in report
