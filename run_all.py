@@ -288,9 +288,10 @@ def report(out):
     for env_name in env_names:
         # each (env, seed) trains its own judge, which all methods of that seed share
         judges = {}
-        for f, _ in sum((res[k] for k in res if k[0] == env_name), []):
-            if f.get("regressor_error"):
-                judges.setdefault(f["seed"], f)
+        for (e, _), runs in res.items():
+            for f, _ in runs:
+                if e == env_name and f.get("regressor_error"):
+                    judges.setdefault(f["seed"], f)
         for seed, f in sorted(judges.items()):
             lines.append(f"- {ENV_LABEL[env_name]} judge, seed {seed}: held-out mean abs. error " +
                          ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()) +
