@@ -1218,20 +1218,71 @@ def show(out="envs_show.png", n=6, seed=0):
     print(f"wrote {out}")
 
 
+def camera_centre(P):
+    """World position of the camera of a (3, 4) camera matrix P: the point with P [c, 1] = 0."""
+    return -np.linalg.solve(P[:, :3], P[:, 3])
+
+
+def view_ray_pixels(deltas=(0.005, 0.01, 0.02), n=200, seed=0, log=print):
+    """What the one 84x84 view shows of a pick-and-place move (issue 3's readout target).
+
+    For n random valid states, count the pixels that change when the hand (with a held cube)
+    moves by delta along the camera's view ray through it, and across it (horizontally); and
+    when a resting cube slides by delta away from the camera or sideways. Along the ray only the
+    hand's apparent size and shading change, so that is where a readout can be blind. Returns
+    {(part, delta): (median pixels changed along, across, share of states with none along)}."""
+    env = make("pickplace")
+    centre = camera_centre(env.camera_matrix())
+    rng = np.random.default_rng(seed)
+    states = [env.sample_state(rng) for _ in range(n)]
+    unit = lambda v: v / _norm(v)  # noqa: E731
+    rows = {}
+    for part in ("hand", "cube"):
+        for delta in deltas:
+            counts = []
+            for s in states:
+                held = s[6] > env.scene["cube_half"] + 0.005
+                if part == "cube" and held:
+                    continue  # a held cube moves with the hand
+                p = s[0:3] if part == "hand" else s[4:7]
+                ray = unit(p - centre)
+                if part == "cube":  # resting: z is fixed, so along = away from the camera on the table
+                    ray = unit(ray * [1.0, 1.0, 0.0])
+                moves = (delta * ray, delta * unit(np.cross(ray, [0.0, 0.0, 1.0])))
+                image = env.render(s).astype(int)
+                changed = []
+                for v in moves:
+                    t = s.copy()
+                    t[4:7] += v if (part == "cube" or held) else 0.0
+                    t[0:3] += v if part == "hand" else 0.0
+                    changed.append(int((np.abs(env.render(t).astype(int) - image).max(2) > 0).sum()))
+                counts.append(changed)
+            c = np.array(counts)
+            rows[part, delta] = (float(np.median(c[:, 0])), float(np.median(c[:, 1])), float(np.mean(c[:, 0] == 0)))
+            log(f"pickplace {part} moved {100 * delta:.1f} cm ({len(c)} states): pixels changed, median: along the "
+                f"view ray {rows[part, delta][0]:.0f}, across {rows[part, delta][1]:.0f}; states with none "
+                f"changed along {rows[part, delta][2]:.2f}")
+    env.close()
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--bench", action="store_true", help="steps/s with and without rendering, bare render rate")
     p.add_argument("--show", action="store_true", help="write a PNG grid of random frames and goal images")
+    p.add_argument("--ray", action="store_true", help="pixels a pick-and-place move changes along / across the view ray")
     p.add_argument("--out", default="envs_show.png", help="PNG file for --show")
     p.add_argument("--steps", type=int, default=1000, help="steps per measurement for --bench")
     args = p.parse_args(argv)
-    if not (args.bench or args.show):
+    if not (args.bench or args.show or args.ray):
         p.print_help()
         return 1
     if args.show:
         show(args.out)
     if args.bench:
         bench(n=args.steps)
+    if args.ray:
+        view_ray_pixels()
     return 0
 
 

@@ -249,6 +249,37 @@ def test_camera_matrix_projects_to_rendered_centroid(all_envs, name, part, colou
 
 
 @pytest.mark.parametrize("name", envs.ENVS)
+def test_camera_centre_is_the_simulators_camera_position(all_envs, name):
+    env = all_envs[name]
+    mujoco_data = env._scratch  # camera_matrix() ran mj_forward on it
+    centre = envs.camera_centre(env.camera_matrix())
+    np.testing.assert_allclose(centre, mujoco_data.cam_xpos[env._camera], atol=1e-9)
+
+
+def test_ray_split_separates_along_and_across_the_view_ray():
+    rng = np.random.default_rng(0)
+    centre, points, err = rng.normal(size=3), rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    along, across = vae.ray_split(err, points, centre)
+    np.testing.assert_allclose(along ** 2 + across ** 2, (err ** 2).sum(1))  # Pythagoras
+    ray = (points - centre) / np.linalg.norm(points - centre, axis=1, keepdims=True)
+    along, across = vae.ray_split(-0.03 * ray, points, centre)  # an error purely along the ray
+    np.testing.assert_allclose(along, 0.03)
+    np.testing.assert_allclose(across, 0.0, atol=1e-12)
+    side = np.cross(ray, [0.0, 0.0, 1.0])  # ... and one purely across it
+    along, across = vae.ray_split(side, points, centre)
+    np.testing.assert_allclose(along, 0.0, atol=1e-12)
+    np.testing.assert_allclose(across, np.linalg.norm(side, axis=1))
+
+
+def test_view_ray_pixels_counts_changed_pixels_of_a_real_move():
+    rows = envs.view_ray_pixels(deltas=(0.0, 0.03), n=6, log=lambda s: None)
+    for part in ("hand", "cube"):
+        assert rows[part, 0.0] == (0.0, 0.0, 1.0)  # no move, no changed pixel
+        along, across, none_along = rows[part, 0.03]
+        assert along > 0 and across > 0 and none_along < 1.0
+
+
+@pytest.mark.parametrize("name", envs.ENVS)
 def test_scripted_controller_solves_task(all_envs, name):
     env = all_envs[name]
     n, lifted = 10, 0

@@ -891,6 +891,16 @@ def readout_errors(y_hat, y_true, state_names):
             for part, idx in state_parts(state_names).items()}
 
 
+def ray_split(err, points, centre):
+    """Split 3-D readout errors (B, 3) at true points (B, 3) into the part along the camera's view
+    ray through each point and the part across it -> (along, across), each (B,) in metres. A single
+    view fixes a point's two image coordinates; along the ray only its apparent size changes."""
+    ray = points - centre
+    ray = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    along = (err * ray).sum(1)
+    return np.abs(along), np.linalg.norm(err - along[:, None] * ray, axis=1)
+
+
 @torch.no_grad()
 def physics_filtered_prior(model, n_draws, n_candidates, generator=None):
     """The physics filter: each draw takes N prior candidates z ~ N(0, I) and keeps ONE with
@@ -954,6 +964,17 @@ def run_demo(cfg: DemoConfig):
         flag = "" if unit == "rad" or part == "grip" else ("  (target <= 0.01 m: met)" if e <= 0.01
                                                          else "  (target <= 0.01 m: MISSED)")
         print(f"    {part:6s} {e:.4f} {unit}{flag}")
+    centre, s = envs.camera_centre(env.camera_matrix()), test["state"]
+    for part, idx in state_parts(names).items():
+        if len(idx) == 3:  # where a single view is weak: along the view ray (issue 3)
+            along, across = ray_split(y_hat[:, idx] - s[:, idx], s[:, idx], centre)
+            print(f"    {part:6s} along the camera's view ray {along.mean():.4f} m, across it {across.mean():.4f} m")
+    if "cube_z" in names:
+        cube = state_parts(names)["cube"]
+        err = np.linalg.norm(y_hat[:, cube] - s[:, cube], axis=1)
+        rest = s[:, names.index("cube_z")] < envs.SCENE[cfg.env]["cube_half"] + 0.005
+        print(f"    cube resting on the table {err[rest].mean():.4f} m ({rest.sum()} frames), "
+              f"off it {err[~rest].mean() if (~rest).any() else float('nan'):.4f} m ({(~rest).sum()} frames)")
 
     # (b) physically valid share of prior samples, without and with the physics filter (SIR)
     g = torch.Generator().manual_seed(cfg.seed)
