@@ -1253,8 +1253,10 @@ def view_ray_pixels(deltas=(0.005, 0.01, 0.02), n=200, seed=0, log=print):
                 changed = []
                 for v in moves:
                     t = s.copy()
-                    t[4:7] += v if (part == "cube" or held) else 0.0
-                    t[0:3] += v if part == "hand" else 0.0
+                    if part == "hand":
+                        t[0:3] += v
+                    if part == "cube" or held:  # a held cube moves with the hand
+                        t[4:7] += v
                     changed.append(int((np.abs(env.render(t).astype(int) - image).max(2) > 0).sum()))
                 counts.append(changed)
             c = np.array(counts)
