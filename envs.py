@@ -172,6 +172,12 @@ import numpy as np  # noqa: E402
 IMAGE_SIZE = 84
 VALID_TOL = 1e-6  # every violation <= this counts as valid (float32 rounding of the state)
 
+
+def cube_rest_z(scene):
+    """Highest cube-centre z that still counts as resting on the table; above it the cube must be
+    held (pick-and-place validity, goals, exploration starts and the physics model all use this)."""
+    return scene["table_z"] + scene["cube_half"] + scene["rest_tol"]
+
 # Visual settings shared by the three scenes: software GL is ~30x faster without shadows and
 # multisampling (DESIGN.md); the off-screen buffer is exactly the 84x84 we render.
 _VISUAL = """
@@ -847,7 +853,7 @@ class PickPlace(GoalEnv):
         rel = cube - hand - np.array([0.0, 0.0, sc["grasp_offset"]])
         hold_err = np.sqrt(np.sum(np.maximum(0.0, np.abs(rel) - sc["hold_tol"]) ** 2, -1)
                            + np.maximum(0.0, np.abs(grip - 2 * h) - sc["grip_hold_tol"]) ** 2)
-        lifted = cube[:, 2] - (sc["table_z"] + h + sc["rest_tol"])
+        lifted = cube[:, 2] - cube_rest_z(sc)
         v["cube_unsupported"] = np.where(lifted > 0, np.minimum(np.maximum(lifted, 0.0), hold_err), 0.0)
         return v
 
@@ -881,7 +887,7 @@ class PickPlace(GoalEnv):
 
     def _goal_to_state(self, goal):
         s = self.scene
-        lifted = goal[5] > s["table_z"] + s["cube_half"] + s["rest_tol"]
+        lifted = goal[5] > cube_rest_z(s)
         grip = 2 * s["cube_half"] if lifted else s["grip_range"][1]
         return np.concatenate([goal[:3], [grip], goal[3:]])
 
@@ -964,7 +970,7 @@ def _scripted_pickplace(env, state, goal):
     hand, grip, cube = state[:3].astype(float), float(state[3]), state[4:7].astype(float)
     cube_goal = np.asarray(goal[3:6], float)
     clear_z = s["table_z"] + 2 * h + s["pad_half"][2] + 0.015  # pads clear a cube lying on the table
-    on_table_goal = cube_goal[2] <= s["table_z"] + h + s["rest_tol"]
+    on_table_goal = cube_goal[2] <= cube_rest_z(s)
     rel = cube - hand - off
     held = grip < 2 * h + 0.006 and np.all(np.abs(rel) < np.array(s["hold_tol"]) + 0.005) \
         and cube[2] > s["table_z"] + h - 0.005
@@ -1035,7 +1041,7 @@ def _exploration_start(env, rng):
         state = near if env.is_valid(near) else state
     elif env.name == "pickplace" and rng.random() < 0.5 and env.is_valid(state):
         cube = state[4:7]
-        if cube[2] <= s["table_z"] + s["cube_half"] + s["rest_tol"]:  # open hand just above the cube
+        if cube[2] <= cube_rest_z(s):  # open hand just above the cube
             jitter = np.append(rng.normal(0, 0.01, 2), rng.uniform(0, 0.06))
             hand = cube - np.array([0.0, 0.0, s["grasp_offset"]]) + jitter
             near = np.concatenate([np.clip(hand, s["hand_low"], s["hand_high"]), [s["grip_range"][1]], cube])
@@ -1119,9 +1125,8 @@ def transition_stats(env, data):
     elif env.name == "pusher":
         stats["puck_moved_1mm"] = float(np.mean(np.linalg.norm(s2[:, 2:4] - s[:, 2:4], axis=-1) > 1e-3))
     else:
-        h, z0 = env.scene["cube_half"], env.scene["table_z"]
         moved = np.linalg.norm(s2[:, 4:7] - s[:, 4:7], axis=-1) > 1e-3
-        air = s2[:, 6] > z0 + h + env.scene["rest_tol"]
+        air = s2[:, 6] > cube_rest_z(env.scene)
         stats["cube_moved_1mm"] = float(np.mean(moved))
         stats["cube_in_air"] = float(np.mean(air))
         stats["cube_falling"] = float(np.mean(s2[:, 6] - s[:, 6] < -0.005))
@@ -1241,7 +1246,7 @@ def view_ray_pixels(deltas=(0.005, 0.01, 0.02), n=200, seed=0, log=print):
         for delta in deltas:
             counts = []
             for s in states:
-                held = s[6] > env.scene["cube_half"] + 0.005
+                held = s[6] > cube_rest_z(env.scene)
                 if part == "cube" and held:
                     continue  # a held cube moves with the hand
                 p = s[0:3] if part == "hand" else s[4:7]

@@ -566,7 +566,7 @@ class PickPlaceModel(TaskModel):
         rel = self.cube_rel(y)
         hold = torch.cat([smooth_hinge(rel.abs() - self.c("hold_tol", y)),
                           smooth_hinge((grip - 2 * h).abs() - s["grip_hold_tol"])[:, None]], -1)
-        lifted = smooth_hinge(cube[:, 2] - (s["table_z"] + h + s["rest_tol"]))
+        lifted = smooth_hinge(cube[:, 2] - envs.cube_rest_z(s))
         v["cube_unsupported"] = torch.minimum(lifted, safe_norm(hold, eps=1e-6) - 1e-6)
         return v
 
@@ -590,7 +590,7 @@ class PickPlaceModel(TaskModel):
         hand, grip, cube = y[:, :3], y[:, 3:4], y[:, 4:7]
         cube_goal = y_goal[:, 4:7]
         clear_z = s["table_z"] + 2 * h + s["pad_half"][2] + 0.015  # pads clear a cube on the table
-        table_goal = cube_goal[:, 2:3] <= s["table_z"] + h + s["rest_tol"]
+        table_goal = cube_goal[:, 2:3] <= envs.cube_rest_z(s)
         _, held, rel = self.grasp(y)
         held = (held > 0.5)[:, None]
         open_, close = torch.ones_like(grip), -torch.ones_like(grip)

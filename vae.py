@@ -972,7 +972,7 @@ def run_demo(cfg: DemoConfig):
     if "cube_z" in names:
         cube = state_parts(names)["cube"]
         err = np.linalg.norm(y_hat[:, cube] - s[:, cube], axis=1)
-        rest = s[:, names.index("cube_z")] < envs.SCENE[cfg.env]["cube_half"] + 0.005
+        rest = s[:, names.index("cube_z")] <= envs.cube_rest_z(envs.SCENE[cfg.env])
         print(f"    cube resting on the table {err[rest].mean():.4f} m ({rest.sum()} frames), "
               f"off it {err[~rest].mean() if (~rest).any() else float('nan'):.4f} m ({(~rest).sum()} frames)")
 
