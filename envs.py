@@ -1240,12 +1240,13 @@ def view_ray_pixels(deltas=(0.005, 0.01, 0.02), n=200, seed=0, log=print):
     centre = camera_centre(env.camera_matrix())
     rng = np.random.default_rng(seed)
     states = [env.sample_state(rng) for _ in range(n)]
+    images = [env.render(s) for s in states]  # each state's own frame, rendered once
     unit = lambda v: v / _norm(v)  # noqa: E731
     rows = {}
     for part in ("hand", "cube"):
         for delta in deltas:
             counts = []
-            for s in states:
+            for s, image in zip(states, images):
                 held = s[6] > cube_rest_z(env.scene)
                 if part == "cube" and held:
                     continue  # a held cube moves with the hand
@@ -1254,7 +1255,6 @@ def view_ray_pixels(deltas=(0.005, 0.01, 0.02), n=200, seed=0, log=print):
                 if part == "cube":  # resting: z is fixed, so along = away from the camera on the table
                     ray = unit(ray * [1.0, 1.0, 0.0])
                 moves = (delta * ray, delta * unit(np.cross(ray, [0.0, 0.0, 1.0])))
-                image = env.render(s).astype(int)
                 changed = []
                 for v in moves:
                     t = s.copy()
