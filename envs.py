@@ -1273,6 +1273,31 @@ def view_ray_pixels(deltas=(0.005, 0.01, 0.02), n=200, seed=0, log=print):
     return rows
 
 
+def cube_visible_share(env, states):
+    """(N,) share of the cube's pixels that the hand and fingers leave visible in each pick-and-place
+    state's frame: cube pixels in a segmentation render of the state / with the hand moved far out
+    of view (issue 3: where the hand hides the cube, one view cannot place it)."""
+    m, d = env.model, env._scratch
+    renderer = mujoco.Renderer(m, IMAGE_SIZE, IMAGE_SIZE)
+    renderer.enable_segmentation_rendering()
+    cube = m.geom("cube").id
+
+    def cube_pixels():
+        renderer.update_scene(d, camera=env._camera)
+        seg = renderer.render()  # (H, W, 2): object id, object type
+        return int(((seg[..., 0] == cube) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)).sum())
+
+    share = []
+    for state in states:
+        env._write(d, env._check_state(state))
+        seen = cube_pixels()
+        d.qpos[:3] = 10.0  # the hand's slide joints: far out of the frame
+        mujoco.mj_kinematics(m, d)
+        share.append(seen / max(cube_pixels(), 1))
+    renderer.close()
+    return np.array(share)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--bench", action="store_true", help="steps/s with and without rendering, bare render rate")

@@ -279,6 +279,28 @@ def test_view_ray_pixels_counts_changed_pixels_of_a_real_move():
         assert along > 0 and across > 0 and none_along < 1.0
 
 
+def test_cube_visible_share_matches_red_pixels_of_the_rgb_frame():
+    env = envs.make("pickplace")
+    rng = np.random.default_rng(3)
+    s = env.nominal_state().astype(np.float64)
+    centre = envs.camera_centre(env.camera_matrix())
+    front = s.copy()  # the hand 8 cm in front of the cube on the camera's ray through it
+    front[:3] = s[4:7] + 0.08 * (centre - s[4:7]) / np.linalg.norm(centre - s[4:7])
+    states = [s, front] + [env.sample_state(rng) for _ in range(6)]
+    share = envs.cube_visible_share(env, states)
+
+    def red(image):  # the cube is the only red part of the scene (independent of segmentation)
+        x = image.astype(int)
+        return ((x[..., 0] > 1.6 * x[..., 1]) & (x[..., 0] > 1.6 * x[..., 2]) & (x[..., 0] > 60)).sum()
+
+    for state, v in zip(states, share):
+        away = state.copy()
+        away[:3] = 10.0  # the hand out of the frame
+        np.testing.assert_allclose(v, red(env.render(state)) / red(env.render(away)), atol=0.05)
+    assert share[0] == 1.0 and share[1] < 0.8  # nothing in front of it; the hand in front
+    env.close()
+
+
 @pytest.mark.parametrize("name", envs.ENVS)
 def test_scripted_controller_solves_task(all_envs, name):
     env = all_envs[name]
@@ -811,6 +833,31 @@ def test_keypoint_map_peaks_where_camera_matrix_projects(env_name):
     env.close()
 
 
+def test_spatial_soft_argmax_matches_numpy_mean_and_std():
+    g = torch.Generator().manual_seed(0)
+    n = 42
+    coords = (torch.arange(n, dtype=torch.float32) + 0.5) / n * 2 - 1
+    h = 3 * torch.randn(2, 3, n, n, generator=g)
+    h[1, 0] = -50.0
+    h[1, 0, 7, 30] = 50.0  # one cell holds all the mass: row 7, column 30, no spread
+    out = vae.spatial_soft_argmax(h, coords, spread=True).numpy()  # (2, 12): [u, v, s_u, s_v] x 3
+    assert vae.spatial_soft_argmax(h, coords).shape == (2, 6)
+    c = coords.numpy().astype(np.float64)
+    for b in range(2):
+        for k in range(3):
+            p = np.exp(h[b, k].double().numpy() - h[b, k].max().item())
+            p /= p.sum()
+            rows, cols = np.meshgrid(c, c, indexing="ij")  # p[r, col]
+            u, v = (p * cols).sum(), (p * rows).sum()
+            s_u, s_v = np.sqrt((p * (cols - u) ** 2).sum()), np.sqrt((p * (rows - v) ** 2).sum())
+            s_u, s_v = max(s_u, 1e-3), max(s_v, 1e-3)  # the function's floor, sqrt(1e-6)
+            np.testing.assert_allclose(out[b, [k, 3 + k, 6 + k, 9 + k]], [u, v, s_u, s_v], atol=2e-4)
+    assert abs(out[1, 0] - c[30]) < 1e-5 and abs(out[1, 3] - c[7]) < 1e-5 and out[1, 6] <= 1.001e-3
+    enc = vae.ConvEncoder(3, fine=True)
+    x = torch.rand(2, 3, 84, 84, generator=g)
+    assert enc(x).shape == (2, enc.feature_dim) and enc.coord_dim == 4 * 32
+
+
 def test_decoded_images_have_shape_b_3_84_84(pusher_data):
     data, cam = pusher_data
     models = [vae.BetaVAE(4), vae.ConditionalVAE(4, 4), make_p3(data, cam)]
@@ -825,12 +872,13 @@ def test_decoded_images_have_shape_b_3_84_84(pusher_data):
         assert x1.shape == (5, 3, 84, 84)
 
 
-@pytest.mark.parametrize("kind", ["beta", "cvae", "p3"])
+@pytest.mark.parametrize("kind", ["beta", "cvae", "p3", "p3_fine"])
 def test_each_vae_loss_falls_on_real_frames(pusher_data, kind):
     data, cam = pusher_data
     torch.manual_seed(0)
     model = {"beta": lambda: vae.BetaVAE(4), "cvae": lambda: vae.ConditionalVAE(4, 4),
-             "p3": lambda: make_p3(data, cam)}[kind]()
+             "p3": lambda: make_p3(data, cam),
+             "p3_fine": lambda: make_p3(data, cam, fine_encoder=True)}[kind]()
     idx = np.r_[np.flatnonzero(data["labelled"])[:16], np.flatnonzero(~data["labelled"])[:16]]
     fixed = vae.make_batch(data, idx)
     vae.fit_mean_image(model, data["image"])  # the normalisation train_vae would set, fixed first

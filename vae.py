@@ -96,45 +96,73 @@ def to_uint8_image(x: torch.Tensor) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Conv encoder / decoder for 84x84 RGB
 # ---------------------------------------------------------------------------------------------
+def _convs(widths, strides):
+    """3x3 convs (padding 1) from widths[i] to widths[i + 1] channels with stride strides[i],
+    ReLU between them (none after the last)."""
+    layers = []
+    for c_in, c_out, stride in zip(widths[:-1], widths[1:], strides):
+        layers += [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
 class ConvEncoder(nn.Module):
     """E(x): stride-2 convs 16-32 (84 -> 42 -> 21), a conv at 21x21 giving C feature maps, then two
     paths: a spatial soft-argmax (Finn et al. 2016, deep spatial autoencoders) turning each map into
     the expected image position (u, v) of its activation, and a global path (convs 32-64 to 6x6, a
     linear layer). Output: [2C soft-argmax coordinates, feature_dim global features].
+    fine=True (issue 3, for pick-and-place's depth along the view ray; off by default, so every
+    published result keeps its encoder): four convs to C maps at 42x42, and each map's spread too,
+    output [4C, feature_dim]; a p3-VAE trains ~1.4x slower with it (36 against 49 images/s).
 
     Why the soft-argmax: a plain flatten + linear head memorised positions (measured on 400
     labelled pusher frames, 60 s: 2.5-3 cm held-out error), the soft-argmax path reached ~2 mm.
     """
 
-    def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32):
+    def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32,
+                 fine: bool = False):
         super().__init__()
-        self.conv = nn.Sequential(
-            nn.Conv2d(in_channels, 16, 3, 2, 1), nn.ReLU(),  # (B, 16, 42, 42)
-            nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(),           # (B, 32, 21, 21)
-            nn.Conv2d(32, keypoints, 3, 1, 1),               # (B, C, 21, 21)
-        )
-        self.glob = nn.Sequential(
-            nn.ReLU(),
-            nn.Conv2d(keypoints, 32, 3, 2, 1), nn.ReLU(),    # (B, 32, 11, 11)
-            nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),           # (B, 64, 6, 6)
-        )
+        self.fine = fine
+        C = keypoints
+        if not fine:  # (B, 3, 84, 84) -> 16 x 42x42 -> 32 x 21x21 -> C maps at 21x21
+            self.conv = _convs([in_channels, 16, 32, C], strides=[2, 2, 1])
+            glob = _convs([C, 32, 64], strides=[2, 2])  # -> 32 x 11x11 -> 64 x 6x6
+        else:  # issue 3's finer variant: 16 x 42x42 -> 32 -> 32 -> C maps, all at 42x42
+            self.conv = _convs([in_channels, 16, 32, 32, C], strides=[2, 1, 1, 1])
+            glob = _convs([C, 32, 32, 64], strides=[2, 2, 2])  # -> 21x21 -> 11x11 -> 64 x 6x6
+        self.glob = nn.Sequential(nn.ReLU(), *glob, nn.ReLU())
         self.fc = nn.Linear(64 * 6 * 6, feature_dim)
-        self.register_buffer("coords", (torch.arange(21, dtype=torch.float32) + 0.5) / 21 * 2 - 1)
+        n = 42 if fine else 21
+        self.register_buffer("coords", (torch.arange(n, dtype=torch.float32) + 0.5) / n * 2 - 1)
         # The data's mean frame, subtracted at the input (set by fit_mean_image before training)
         self.register_buffer("mean_image", torch.full((in_channels, IMAGE_SIZE, IMAGE_SIZE), 0.5))
         self.register_buffer("mean_fitted", torch.tensor(False))
-        self.coord_dim = 2 * keypoints  # the first coord_dim features are the soft-argmax (u, v)
-        self.feature_dim = 2 * keypoints + feature_dim
+        # the first coord_dim features are the soft-argmax (u, v), and for fine=True each map's
+        # spread (std of u and of v): a part's apparent size, i.e. its depth along the view ray
+        self.coord_dim = (4 if fine else 2) * keypoints
+        self.feature_dim = self.coord_dim + feature_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.conv(x - self.mean_image)  # only what differs from the mean frame; (B, C, 21, 21)
-        B, C, H, W = h.shape
-        p = F_nn.softmax(h.flatten(2), -1).view(B, C, H, W)  # (B, C, 441) -> (B, C, 21, 21)
-        u = (p.sum(2) * self.coords).sum(-1)  # (B, C) expected column in [-1, 1]
-        v = (p.sum(3) * self.coords).sum(-1)  # (B, C) expected row
+        h = self.conv(x - self.mean_image)  # only what differs from the mean frame; (B, C, n, n)
+        points = spatial_soft_argmax(h, self.coords, spread=self.fine)  # (B, 2C) or (B, 4C)
         g = self.glob(h).flatten(1)  # (B, 64, 6, 6) -> (B, 2304)
         # ELU, not ReLU: with ReLU the whole fc layer died early on these near-constant frames
-        return torch.cat([u, v, F_nn.elu(self.fc(g))], 1)  # (B, 2C + feature_dim)
+        return torch.cat([points, F_nn.elu(self.fc(g))], 1)  # (B, coord_dim + feature_dim)
+
+
+def spatial_soft_argmax(h, coords, spread: bool = False):
+    """Each (n, n) map of h (B, C, n, n) as a distribution p = softmax over its cells -> its
+    expected column u and row v in the units of coords (n cell centres), [u, v] (B, 2C) (Finn et
+    al. 2016); spread=True appends each map's standard deviation along columns and along rows,
+    sqrt(E[u^2] - E[u]^2) (kept off 0 for a finite gradient), [u, v, s_u, s_v] (B, 4C)."""
+    B, C, H, W = h.shape
+    p = F_nn.softmax(h.flatten(2), -1).view(B, C, H, W)  # (B, C, n*n) -> (B, C, n, n)
+    p_u, p_v = p.sum(2), p.sum(3)  # (B, C, n) marginals over columns and over rows
+    u, v = (p_u * coords).sum(-1), (p_v * coords).sum(-1)  # (B, C) each
+    if not spread:
+        return torch.cat([u, v], 1)
+    s_u = ((p_u * coords ** 2).sum(-1) - u ** 2).clamp_min(1e-6).sqrt()
+    s_v = ((p_v * coords ** 2).sum(-1) - v ** 2).clamp_min(1e-6).sqrt()
+    return torch.cat([u, v, s_u, s_v], 1)
 
 
 class ConvDecoder(nn.Module):
@@ -529,13 +557,14 @@ class P3VAE(nn.Module):
     Weights alpha, lam, w_constraint, w_ode, w_next: see p3vae_objective. beta_E multiplies the
     KL of z_E in L and U (1 = Eqs. 8-9 exactly; 30 was tried against the tinted prior samples
     that an out-of-distribution z_E gives, and did not remove them). train_vae draws
-    labelled_share of each batch from the labelled frames.
+    labelled_share of each batch from the labelled frames. fine_encoder: ConvEncoder(fine=True).
     """
 
     def __init__(self, env_name, camera_matrix, state_mean, state_std, dim_E: int = 4,
                  sigma_px: float = 1.5, sigma_x: float = SIGMA_X, alpha: float = 0.5,
                  lam: float = 1e4, w_constraint: float = 10.0, w_ode: float = 10.0,
-                 w_next: float = 1.0, labelled_share: float = 0.5, beta_E: float = 1.0):
+                 w_next: float = 1.0, labelled_share: float = 0.5, beta_E: float = 1.0,
+                 fine_encoder: bool = False):
         super().__init__()
         physics = physics_module.PHYSICS[env_name]
         object.__setattr__(self, "physics", physics)  # shared task model, not a trainable submodule
@@ -546,7 +575,7 @@ class P3VAE(nn.Module):
         self.alpha, self.lam = alpha, lam
         self.w_constraint, self.w_ode, self.w_next = w_constraint, w_ode, w_next
         self.labelled_share = labelled_share  # train_vae draws this share of each batch from labels
-        self.encoder = ConvEncoder(3)
+        self.encoder = ConvEncoder(3, fine=fine_encoder)
         feat, n_coord = self.encoder.feature_dim, self.encoder.coord_dim
         # f_I reads only E's soft-argmax key points: with the global features too, it memorised the
         # labelled frames and read held-out frames 7 cm off; f_E reads all of E(x) and mu_I.
@@ -812,11 +841,13 @@ def batch_indices(data, batch_size, rng, labelled_share=None):
 
 
 def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print,
-              seed: int = 0, max_seconds: float | None = None, name: str | None = None):
+              seed: int = 0, max_seconds: float | None = None, name: str | None = None,
+              on_epoch=None):
     """Adam on model.loss over prepared data (see prepare_data) -> history (one dict per epoch).
 
     Progress line per epoch: epoch, mean loss terms, images/s. max_seconds stops early (checked
-    after every batch), so a demo can share a wall-clock budget between models.
+    after every batch), so a demo can share a wall-clock budget between models. on_epoch(model)
+    runs after each epoch's line (in eval mode), e.g. to print a held-out figure.
     """
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
@@ -844,6 +875,10 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
         if log is not None:
             terms = " ".join(f"{k} {row[k]:.4g}" for k in sorted(sums))
             log(f"[{name}] epoch {epoch} | {terms} | {row['images_per_s']:.0f} img/s")
+        if on_epoch is not None:
+            model.eval()
+            on_epoch(model)
+            model.train()
         if max_seconds is not None and time.time() - t_start > max_seconds:
             break
     model.eval()
@@ -868,11 +903,13 @@ class DemoConfig:
     seconds_beta: float = 60.0       # wall-clock training budget of the beta-VAE
     seconds_cvae: float = 60.0       # ... of the CC-VAE
     seconds_p3: float = 150.0        # ... of the p3-VAE
+    seconds_p3_low_lr: float = 0.0   # then a second p3-VAE phase at lr 1e-4 (fresh Adam), if > 0
     batch_size: int = 32             # 32 beat 64 per wall-clock second on one core (more steps)
     epochs: int = 1000               # upper bound; the budgets stop training first
     prior_samples: int = 1000        # prior draws for the validity share
     sir_candidates: int = 100        # N candidates per SIR draw of the physics filter
     seed: int = 0                    # seed of data collection and training
+    fine_encoder: bool = False       # p3-VAE with ConvEncoder(fine=True) (issue 3; off by default)
 
 
 def state_parts(state_names):
@@ -950,14 +987,29 @@ def run_demo(cfg: DemoConfig):
 
     beta_vae = BetaVAE(LATENT_DIM[cfg.env])
     cvae = ConditionalVAE(LATENT_DIM[cfg.env], 4)
-    p3 = P3VAE(cfg.env, env.camera_matrix(), mean, std)
+    p3 = P3VAE(cfg.env, env.camera_matrix(), mean, std, fine_encoder=cfg.fine_encoder)
+    names = envs.SCENE[cfg.env]["state_names"]
+
+    def held_out_state(model):  # f_I^theta(mu_I(x)) of the held-out frames
+        with torch.no_grad():
+            return model.physical_state(model.encode(test["image"])).numpy()
+
+    weights = os.path.join(cfg.out, f"{cfg.env}_p3vae.pt")
+
+    def readout_progress(model):  # one line per p3-VAE epoch (is the readout still improving?),
+        errs = readout_errors(held_out_state(model), test["state"], names)  # and its weights so far
+        print("[P3VAE] held-out readout | " + " ".join(f"{k} {v:.4f}" for k, v in errs.items()))
+        torch.save(model.state_dict(), weights)
+
     for model, secs in ((beta_vae, cfg.seconds_beta), (cvae, cfg.seconds_cvae), (p3, cfg.seconds_p3)):
-        train_vae(model, data, cfg.epochs, batch_size=cfg.batch_size, max_seconds=secs, seed=cfg.seed)
+        train_vae(model, data, cfg.epochs, batch_size=cfg.batch_size, max_seconds=secs, seed=cfg.seed,
+                  on_epoch=readout_progress if model is p3 else None)
+    if cfg.seconds_p3_low_lr > 0:  # Adam's steps at 1e-3 leave the readout noisy epoch to epoch
+        train_vae(p3, data, cfg.epochs, batch_size=cfg.batch_size, lr=1e-4, seed=cfg.seed,
+                  max_seconds=cfg.seconds_p3_low_lr, on_epoch=readout_progress, name="P3VAE lr 1e-4")
 
     # (a) z_I readout on held-out frames: f_I^theta(mu_I(x)) against the simulator state
-    with torch.no_grad():
-        y_hat = p3.physical_state(p3.encode(test["image"])).numpy()
-    names = envs.SCENE[cfg.env]["state_names"]
+    y_hat = held_out_state(p3)
     print(f"(a) p3-VAE z_I readout, mean error per part on {cfg.test_frames} held-out frames:")
     for part, e in readout_errors(y_hat, test["state"], names).items():
         unit = "rad" if part.startswith("q") else "m"
@@ -975,6 +1027,10 @@ def run_demo(cfg: DemoConfig):
         rest = s[:, names.index("cube_z")] <= envs.cube_rest_z(envs.SCENE[cfg.env])
         print(f"    cube resting on the table {err[rest].mean():.4f} m ({rest.sum()} frames), "
               f"off it {err[~rest].mean() if (~rest).any() else float('nan'):.4f} m ({(~rest).sum()} frames)")
+        hid = envs.cube_visible_share(env, s) < 0.75  # one view cannot place a hidden cube
+        print(f"    cube where the hand hides over a quarter of it "
+              f"{err[hid].mean() if hid.any() else float('nan'):.4f} m ({hid.sum()} frames), "
+              f"elsewhere {err[~hid].mean():.4f} m ({(~hid).sum()} frames)")
 
     # (b) physically valid share of prior samples, without and with the physics filter (SIR)
     g = torch.Generator().manual_seed(cfg.seed)
@@ -1011,7 +1067,7 @@ def run_demo(cfg: DemoConfig):
                   [prior_b, prior_c, prior_p, prior_s],
                   ["beta-VAE z~N(0,I)", "CC-VAE [z, c(x0)]", "p3-VAE z~N(0,I)", "p3-VAE physics filter"])
     print(f"PNGs in {cfg.out}: {cfg.env}_reconstructions.png, {cfg.env}_next_frame.png, "
-          f"{cfg.env}_prior_samples.png")
+          f"{cfg.env}_prior_samples.png; p3-VAE weights (saved after every epoch): {weights}")
     env.close()
 
 
@@ -1055,7 +1111,11 @@ def main():
     p.add_argument("--demo", metavar="ENV", help="collect, train the three VAEs, write PNGs, print figures")
     p.add_argument("--bench", action="store_true", help="images/s of one training step at batch 64")
     for f, v in DemoConfig.__dataclass_fields__.items():
-        if f != "env":
+        if f == "env":
+            continue
+        if isinstance(v.default, bool):
+            p.add_argument("--" + f.replace("_", "-"), action="store_true")
+        else:
             p.add_argument("--" + f.replace("_", "-"), type=type(v.default), default=v.default)
     args = p.parse_args()
     if args.bench:
