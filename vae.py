@@ -1024,13 +1024,14 @@ def run_demo(cfg: DemoConfig):
     if "cube_z" in names:
         cube = state_parts(names)["cube"]
         err = np.linalg.norm(y_hat[:, cube] - s[:, cube], axis=1)
+
+        def on(mask):  # the cube's mean error over the frames of mask (nan if there are none)
+            return f"{err[mask].mean() if mask.any() else float('nan'):.4f} m ({mask.sum()} frames)"
+
         rest = s[:, names.index("cube_z")] <= envs.cube_rest_z(envs.SCENE[cfg.env])
-        print(f"    cube resting on the table {err[rest].mean():.4f} m ({rest.sum()} frames), "
-              f"off it {err[~rest].mean() if (~rest).any() else float('nan'):.4f} m ({(~rest).sum()} frames)")
+        print(f"    cube resting on the table {on(rest)}, off it {on(~rest)}")
         hid = envs.cube_visible_share(env, s) < 0.75  # one view cannot place a hidden cube
-        print(f"    cube where the hand hides over a quarter of it "
-              f"{err[hid].mean() if hid.any() else float('nan'):.4f} m ({hid.sum()} frames), "
-              f"elsewhere {err[~hid].mean():.4f} m ({(~hid).sum()} frames)")
+        print(f"    cube where the hand hides over a quarter of it {on(hid)}, elsewhere {on(~hid)}")
 
     # (b) physically valid share of prior samples, without and with the physics filter (SIR)
     g = torch.Generator().manual_seed(cfg.seed)
