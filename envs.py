@@ -138,6 +138,7 @@ SCENE = {
         grip_force=10.0,  # finger actuator force limit (N)
         pad_half=(0.006, 0.015, 0.025),  # finger pad box half sizes (x: thickness, y, z)
         palm_half=(0.058, 0.018, 0.01),  # palm box, directly above the pads
+        hand_shadow_radius=0.025,  # the optional disc below the hand (make("pickplace", hand_shadow=True))
         # Cube centre z - hand z when grasped: the cube is held 1 cm below the pad centre, so its
         # top stays 1.5 cm below the palm and a cube on the table is grasped at hand_low z.
         grasp_offset=-0.01,
@@ -190,6 +191,7 @@ _VISUAL = """
 # Saturated colours, one per moving part, against a plain light table.
 _RED, _BLUE, _GREEN, _YELLOW = "0.9 0.1 0.1 1", "0.1 0.25 0.95 1", "0.1 0.8 0.15 1", "0.95 0.8 0.05 1"
 _TABLE, _FLOOR, _WALL = "0.75 0.75 0.72 1", "0.45 0.45 0.48 1", "0.35 0.35 0.38 1"
+_SHADOW = "0.3 0.3 0.3 1"  # pickplace's optional hand shadow
 
 
 def _f(v):
@@ -289,7 +291,7 @@ def _pusher_xml(s):
 </mujoco>"""
 
 
-def _pickplace_xml(s):
+def _pickplace_xml(s, hand_shadow=False):
     (tx0, ty0), (tx1, ty1) = s["table_low"], s["table_high"]
     cx, cy = (tx0 + tx1) / 2, (ty0 + ty1) / 2
     px, py, pz = s["pad_half"]
@@ -344,7 +346,7 @@ def _pickplace_xml(s):
         <geom name="pad_r" type="box" pos="{px} 0 0" size="{px} {py} {pz}" mass="0.02" {contact} rgba="{_YELLOW}"/>
       </body>
     </body>
-    <body name="cube">
+{_hand_shadow_xml(s) if hand_shadow else ""}    <body name="cube">
       <joint name="cube_x" type="slide" axis="1 0 0"/>
       <joint name="cube_y" type="slide" axis="0 1 0"/>
       <joint name="cube_z" type="slide" axis="0 0 1"/>
@@ -361,6 +363,16 @@ def _pickplace_xml(s):
     <position name="grip" tendon="opening" kp="1" forcerange="-{ff} {ff}"/>
   </actuator>
 </mujoco>"""
+
+
+def _hand_shadow_xml(s):
+    """A flat dark disc on the table straight below the hand (a mocap body, no contacts, no mass):
+    the cue for the hand's height that the frames lose with shadows off (a true shadow map makes
+    a frame ~3x slower to draw). Where the disc lies relative to the hand in the image fixes the
+    hand along the view ray, which one frame otherwise resolves only from the hand's size."""
+    return (f'    <body name="hand_shadow" mocap="true" pos="0 0.6 {s["table_z"] + 0.0006}">\n'
+            f'      <geom type="cylinder" size="{s["hand_shadow_radius"]} 0.0005" rgba="{_SHADOW}"/>\n'
+            f'    </body>\n')
 
 
 # ----------------------------------------------------------------------------------------------
@@ -478,11 +490,15 @@ class GoalEnv:
             raise ValueError(f"{self.name}: state must have shape ({self.state_dim},), got {state.shape}")
         return state
 
+    def _place_decor(self, d):
+        """Move drawn-only bodies that follow the state (none here; see PickPlace)."""
+
     def _write(self, d, state):
         """Set MjData d to `state` at rest, with servo targets holding it, and run mj_forward."""
         mujoco.mj_resetData(self.model, d)  # also clears the solver warm start: same state, same future
         self._write_qpos(d, state)
         self._hold(d)
+        self._place_decor(d)
         mujoco.mj_forward(self.model, d)
 
     def set_state(self, state):
@@ -531,6 +547,7 @@ class GoalEnv:
         d = self.data
         d.ctrl[:] = self._targets(d, a)
         mujoco.mj_step(self.model, d, nstep=self.frame_skip)
+        self._place_decor(d)
         mujoco.mj_kinematics(self.model, d)  # mj_step leaves poses one sub-step stale; images need the new ones
 
     def step(self, action, render=True):
@@ -786,10 +803,20 @@ class Pusher(GoalEnv):
 # PickPlace: hand xyz + two-finger gripper and one cube; goal = hand xyz + cube xyz.
 # ----------------------------------------------------------------------------------------------
 class PickPlace(GoalEnv):
+    """hand_shadow=True adds a dark disc on the table below the hand (an opt-in depth cue for the
+    p3-VAE readout, issue 3; every published pick-and-place result uses the default scene)."""
     name = "pickplace"
 
+    def __init__(self, hand_shadow=False):
+        self.hand_shadow = bool(hand_shadow)
+        super().__init__()
+
     def _xml(self, s):
-        return _pickplace_xml(s)
+        return _pickplace_xml(s, self.hand_shadow)
+
+    def _place_decor(self, d):
+        if self.hand_shadow:
+            d.mocap_pos[0, :2] = d.qpos[:2]
 
     def nominal_state(self):
         # multiworld SawyerPickAndPlaceEnv: hand reset (0, 0.6, 0.2), object at (0, 0.6, 0.02)
@@ -901,11 +928,15 @@ class PickPlace(GoalEnv):
 _CLASSES = {"reacher": Reacher, "pusher": Pusher, "pickplace": PickPlace}
 
 
-def make(name):
-    """A new environment by name (one of ENVS)."""
+def make(name, **options):
+    """A new environment by name (one of ENVS); options: pickplace's hand_shadow=True."""
     if name not in _CLASSES:
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(ENVS)}")
-    return _CLASSES[name]()
+    valid = {"pickplace": ("hand_shadow",)}.get(name, ())
+    bad = sorted(set(options) - set(valid))
+    if bad:
+        raise ValueError(f"{name}: unknown option(s) {', '.join(bad)}; valid: {', '.join(valid) or 'none'}")
+    return _CLASSES[name](**options)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -248,6 +248,30 @@ def test_camera_matrix_projects_to_rendered_centroid(all_envs, name, part, colou
         assert np.linalg.norm(uvw[:2] / uvw[2] - centroid) < 2.0
 
 
+def test_pickplace_hand_shadow_lies_below_the_hand_and_changes_nothing_else():
+    plain, shaded = envs.make("pickplace"), envs.make("pickplace", hand_shadow=True)
+    P, rng = shaded.camera_matrix(), np.random.default_rng(5)
+    for _ in range(6):  # the disc = the pixels the two scenes draw differently, at the hand's (x, y) on the table
+        hand = np.append(rng.uniform((-0.15, 0.5), (0.15, 0.7)), 0.2)
+        state = np.array([*hand, 0.08, -hand[0], 0.6, shaded.scene["cube_half"]], np.float32)
+        rows, cols = np.nonzero(np.any(plain.render(state) != shaded.render(state), axis=-1))
+        assert len(rows) >= 4
+        uvw = P @ np.array([hand[0], hand[1], shaded.scene["table_z"], 1.0])
+        assert np.linalg.norm(uvw[:2] / uvw[2] - [cols.mean() + 0.5, rows.mean() + 0.5]) < 2.0
+    for env in (plain, shaded):
+        env.reset(seed=3)
+    for a in np.random.default_rng(0).uniform(-1, 1, (30, 4)):  # same dynamics; the disc follows each step
+        obs_p, obs_s = plain.step(a)[0], shaded.step(a)[0]
+        assert np.array_equal(obs_p["state"], obs_s["state"])
+    assert np.array_equal(obs_s["image"], shaded.render(obs_s["state"]))
+    assert not np.array_equal(obs_s["image"], obs_p["image"])
+    with pytest.raises(ValueError, match="hand_shadow"):
+        envs.make("pusher", hand_shadow=True)
+    with pytest.raises(ValueError, match="valid: hand_shadow"):
+        envs.make("pickplace", shadow=True)
+    plain.close(), shaded.close()
+
+
 @pytest.mark.parametrize("name", envs.ENVS)
 def test_camera_centre_is_the_simulators_camera_position(all_envs, name):
     env = all_envs[name]

@@ -910,6 +910,7 @@ class DemoConfig:
     sir_candidates: int = 100        # N candidates per SIR draw of the physics filter
     seed: int = 0                    # seed of data collection and training
     fine_encoder: bool = False       # p3-VAE with ConvEncoder(fine=True) (issue 3; off by default)
+    hand_shadow: bool = False        # pickplace frames with envs' opt-in disc below the hand (issue 3)
 
 
 def state_parts(state_names):
@@ -977,7 +978,7 @@ def run_demo(cfg: DemoConfig):
     torch.set_num_threads(1)
     seed_everything(cfg.seed)
     os.makedirs(cfg.out, exist_ok=True)
-    env = envs.make(cfg.env)
+    env = envs.make(cfg.env, **({"hand_shadow": True} if cfg.hand_shadow else {}))
     t0 = time.time()
     data = envs.collect(env, cfg.frames, np.random.default_rng(cfg.seed))
     test = envs.collect(env, cfg.test_frames, np.random.default_rng(cfg.seed + 1000))
