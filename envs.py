@@ -139,6 +139,7 @@ SCENE = {
         pad_half=(0.006, 0.015, 0.025),  # finger pad box half sizes (x: thickness, y, z)
         palm_half=(0.058, 0.018, 0.01),  # palm box, directly above the pads
         hand_shadow_radius=0.025,  # the optional disc below the hand (make("pickplace", hand_shadow=True))
+        hand_shadow_lift=0.0006,  # ... its centre above the table (a disc 1 mm thick)
         # Cube centre z - hand z when grasped: the cube is held 1 cm below the pad centre, so its
         # top stays 1.5 cm below the palm and a cube on the table is grasped at hand_low z.
         grasp_offset=-0.01,
@@ -370,7 +371,7 @@ def _hand_shadow_xml(s):
     the cue for the hand's height that the frames lose with shadows off (a true shadow map makes
     a frame ~3x slower to draw). Where the disc lies relative to the hand in the image fixes the
     hand along the view ray, which one frame otherwise resolves only from the hand's size."""
-    return (f'    <body name="hand_shadow" mocap="true" pos="0 0.6 {s["table_z"] + 0.0006}">\n'
+    return (f'    <body name="hand_shadow" mocap="true" pos="0 0.6 {s["table_z"] + s["hand_shadow_lift"]}">\n'
             f'      <geom type="cylinder" size="{s["hand_shadow_radius"]} 0.0005" rgba="{_SHADOW}"/>\n'
             f'    </body>\n')
 
@@ -922,6 +923,9 @@ class PickPlace(GoalEnv):
         s = np.atleast_2d(np.asarray(state, dtype=np.float64))
         parts = self._parts(s)
         kp = {"hand": s[:, :3], "cube": s[:, 4:7], "pad_l": parts["pad_l"][0], "pad_r": parts["pad_r"][0]}
+        if self.hand_shadow:  # the disc's centre, on the table below the hand
+            kp["hand_shadow"] = np.hstack([s[:, :2], np.full((len(s), 1), self.scene["table_z"]
+                                                             + self.scene["hand_shadow_lift"])])
         return {k: v[0] for k, v in kp.items()} if np.ndim(state) == 1 else kp
 
 

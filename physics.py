@@ -547,6 +547,12 @@ class PickPlaceModel(TaskModel):
         p = self.parts(y)
         return torch.stack([y[:, :3], y[:, 4:7], p["pad_l"][0], p["pad_r"][0]], 1)  # (B, 4, 3)
 
+    def hand_shadow_point(self, y):
+        """(B, 3) centre of the disc that make("pickplace", hand_shadow=True) draws below the hand
+        (env.keypoints()["hand_shadow"]): the hand's (x, y) on the table."""
+        z = torch.full_like(y[:, :1], self.scene["table_z"] + self.scene["hand_shadow_lift"])
+        return torch.cat([y[:, :2], z], -1)
+
     def violations(self, y):
         """Smooth env.violations (same names and tolerances): the terms of P in Eq. (11)."""
         s, tol = self.scene, self.scene["contact_tol"]

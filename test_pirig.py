@@ -265,6 +265,18 @@ def test_pickplace_hand_shadow_lies_below_the_hand_and_changes_nothing_else():
         assert np.array_equal(obs_p["state"], obs_s["state"])
     assert np.array_equal(obs_s["image"], shaded.render(obs_s["state"]))
     assert not np.array_equal(obs_s["image"], obs_p["image"])
+    # The p3-VAE's physics layer draws the disc as one more key point where the frame has it.
+    layer = vae.PhysicsLayer(physics.PHYSICS["pickplace"], P, shadow_keypoint=True)
+    assert layer.keypoint_names[-1] == "hand_shadow" and layer.num_maps == vae.PhysicsLayer(
+        physics.PHYSICS["pickplace"], P).num_maps + 1
+    state = np.array([0.1, 0.55, 0.15, 0.08, -0.1, 0.65, shaded.scene["cube_half"]], np.float32)
+    rows, cols = np.nonzero(np.any(plain.render(state) != shaded.render(state), axis=-1))
+    peak = layer(physics.PHYSICS["pickplace"].to_ode(torch.as_tensor(state[None])))[0, 4]  # (84, 84)
+    r, c = np.unravel_index(int(peak.argmax()), peak.shape)
+    assert np.hypot(c - cols.mean(), r - rows.mean()) < 2.0
+    assert np.allclose(shaded.keypoints(state)["hand_shadow"][:2], state[:2])
+    with pytest.raises(ValueError, match="only pickplace"):
+        vae.PhysicsLayer(physics.PHYSICS["pusher"], envs.make("pusher").camera_matrix(), shadow_keypoint=True)
     with pytest.raises(ValueError, match="hand_shadow"):
         envs.make("pusher", hand_shadow=True)
     with pytest.raises(ValueError, match="valid: hand_shadow"):

@@ -432,16 +432,22 @@ class PhysicsLayer(nn.Module):
     image's top-left corner, so pixel (r, c) has its centre at (c + 0.5, r + 0.5). One map per key
     point, exp(-d^2 / (2 sigma_px^2)) with peak 1, then one per SKELETON link (d = distance to the
     projected segment). Everything is a buffer or a constant: no trainable parameters.
+    shadow_keypoint=True (pickplace frames with envs' hand_shadow disc) adds the disc's centre,
+    physics.hand_shadow_point, as one more key point: where the frame draws the hand's shadow.
     """
 
     def __init__(self, physics, camera_matrix, sigma_px: float = 1.5, size: int = IMAGE_SIZE,
-                 skeleton=None):
+                 skeleton=None, shadow_keypoint: bool = False):
         super().__init__()
         object.__setattr__(self, "physics", physics)  # not a submodule: nothing of it can be trained
         self.sigma_px, self.size = sigma_px, size
         self.register_buffer("P", torch.as_tensor(np.asarray(camera_matrix), dtype=torch.float32))
         self.register_buffer("grid", torch.arange(size, dtype=torch.float32) + 0.5)  # pixel centres
-        names = list(physics.keypoint_names)
+        if shadow_keypoint and not hasattr(physics, "hand_shadow_point"):
+            raise ValueError(f"shadow_keypoint: only pickplace draws a hand shadow, not {physics.name}")
+        self.shadow_keypoint = shadow_keypoint
+        names = list(physics.keypoint_names) + (["hand_shadow"] if shadow_keypoint else [])
+        self.keypoint_names = names
         skeleton = SKELETON.get(physics.name, ()) if skeleton is None else skeleton
         self.links = [(names.index(a), names.index(b)) for a, b in skeleton]
         self.num_keypoints = len(names)
@@ -472,7 +478,10 @@ class PhysicsLayer(nn.Module):
         return torch.exp(-d2 / (2.0 * self.sigma_px ** 2))
 
     def forward(self, y_ode):
-        pixels = self.project(self.physics.forward_kinematics(y_ode))  # (B, K, 3) world -> (B, K, 2)
+        points = self.physics.forward_kinematics(y_ode)  # (B, K, 3)
+        if self.shadow_keypoint:
+            points = torch.cat([points, self.physics.hand_shadow_point(y_ode)[:, None]], 1)
+        pixels = self.project(points)  # (B, K, 3) world -> (B, K, 2)
         maps = self.keypoint_maps(pixels)
         if self.links:
             maps = torch.cat([maps, self.link_maps(pixels)], 1)  # (B, K + L, H, W)
@@ -522,11 +531,12 @@ class Renderer(nn.Module):
 class P3Decoder(nn.Module):
     """Eq. (5): E[x] = f_E(F[f_I^theta(z_I), z_E]) with k RK4 control steps of F under action a."""
 
-    def __init__(self, physics, camera_matrix, state_mean, state_std, dim_E, sigma_px):
+    def __init__(self, physics, camera_matrix, state_mean, state_std, dim_E, sigma_px,
+                 shadow_keypoint=False):
         super().__init__()
         object.__setattr__(self, "physics", physics)
         self.f_I_theta = AffineState(state_mean, state_std)
-        self.physics_layer = PhysicsLayer(physics, camera_matrix, sigma_px)
+        self.physics_layer = PhysicsLayer(physics, camera_matrix, sigma_px, shadow_keypoint=shadow_keypoint)
         self.renderer = Renderer(self.physics_layer.num_maps, dim_E)
 
     def rollout(self, y, action=None, k: int = 0):
@@ -558,13 +568,14 @@ class P3VAE(nn.Module):
     KL of z_E in L and U (1 = Eqs. 8-9 exactly; 30 was tried against the tinted prior samples
     that an out-of-distribution z_E gives, and did not remove them). train_vae draws
     labelled_share of each batch from the labelled frames. fine_encoder: ConvEncoder(fine=True).
+    shadow_keypoint: the physics layer also draws the hand's shadow point (PhysicsLayer; issue 3).
     """
 
     def __init__(self, env_name, camera_matrix, state_mean, state_std, dim_E: int = 4,
                  sigma_px: float = 1.5, sigma_x: float = SIGMA_X, alpha: float = 0.5,
                  lam: float = 1e4, w_constraint: float = 10.0, w_ode: float = 10.0,
                  w_next: float = 1.0, labelled_share: float = 0.5, beta_E: float = 1.0,
-                 fine_encoder: bool = False):
+                 fine_encoder: bool = False, shadow_keypoint: bool = False):
         super().__init__()
         physics = physics_module.PHYSICS[env_name]
         object.__setattr__(self, "physics", physics)  # shared task model, not a trainable submodule
@@ -591,7 +602,8 @@ class P3VAE(nn.Module):
             self.f_I.logvar.bias.fill_(2.0 * math.log(0.05))
         self.f_E = nn.Sequential(nn.Linear(feat + self.dim_I, 128), nn.ReLU())
         self.f_E_head = GaussianHead(128, dim_E)
-        self.decoder = P3Decoder(physics, camera_matrix, state_mean, state_std, dim_E, sigma_px)
+        self.decoder = P3Decoder(physics, camera_matrix, state_mean, state_std, dim_E, sigma_px,
+                                 shadow_keypoint)
 
     # --- encoder, Eqs. (6)-(7) ---
     def encode_I(self, h):
@@ -911,6 +923,7 @@ class DemoConfig:
     seed: int = 0                    # seed of data collection and training
     fine_encoder: bool = False       # p3-VAE with ConvEncoder(fine=True) (issue 3; off by default)
     hand_shadow: bool = False        # pickplace frames with envs' opt-in disc below the hand (issue 3)
+    shadow_keypoint: bool = False    # ... and the p3-VAE's physics layer draws the disc's key point
 
 
 def state_parts(state_names):
@@ -975,6 +988,8 @@ def save_grid(path, rows, labels):
 def run_demo(cfg: DemoConfig):
     import envs
 
+    if cfg.shadow_keypoint and not cfg.hand_shadow:
+        raise ValueError("--shadow-keypoint draws the disc of --hand-shadow: pass both")
     torch.set_num_threads(1)
     seed_everything(cfg.seed)
     os.makedirs(cfg.out, exist_ok=True)
@@ -988,7 +1003,8 @@ def run_demo(cfg: DemoConfig):
 
     beta_vae = BetaVAE(LATENT_DIM[cfg.env])
     cvae = ConditionalVAE(LATENT_DIM[cfg.env], 4)
-    p3 = P3VAE(cfg.env, env.camera_matrix(), mean, std, fine_encoder=cfg.fine_encoder)
+    p3 = P3VAE(cfg.env, env.camera_matrix(), mean, std, fine_encoder=cfg.fine_encoder,
+               shadow_keypoint=cfg.shadow_keypoint)
     names = envs.SCENE[cfg.env]["state_names"]
 
     def held_out_state(model):  # f_I^theta(mu_I(x)) of the held-out frames
