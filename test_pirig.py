@@ -271,7 +271,7 @@ def test_pickplace_hand_shadow_lies_below_the_hand_and_changes_nothing_else():
         physics.PHYSICS["pickplace"], P).num_maps + 1
     state = np.array([0.1, 0.55, 0.15, 0.08, -0.1, 0.65, shaded.scene["cube_half"]], np.float32)
     rows, cols = np.nonzero(np.any(plain.render(state) != shaded.render(state), axis=-1))
-    peak = layer(physics.PHYSICS["pickplace"].to_ode(torch.as_tensor(state[None])))[0, 4]  # (84, 84)
+    peak = layer(physics.PHYSICS["pickplace"].to_ode(torch.as_tensor(state[None])))[0, layer.num_keypoints - 1]  # (84, 84)
     r, c = np.unravel_index(int(peak.argmax()), peak.shape)
     assert np.hypot(c - cols.mean(), r - rows.mean()) < 2.0
     assert np.allclose(shaded.keypoints(state)["hand_shadow"][:2], state[:2])
