@@ -164,6 +164,7 @@ SCENE = {
 }
 
 import argparse  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)
+import inspect  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -936,7 +937,7 @@ def make(name, **options):
     """A new environment by name (one of ENVS); options: pickplace's hand_shadow=True."""
     if name not in _CLASSES:
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(ENVS)}")
-    valid = {"pickplace": ("hand_shadow",)}.get(name, ())
+    valid = tuple(inspect.signature(_CLASSES[name]).parameters)  # the env class's own options
     bad = sorted(set(options) - set(valid))
     if bad:
         raise ValueError(f"{name}: unknown option(s) {', '.join(bad)}; valid: {', '.join(valid) or 'none'}")
