@@ -818,6 +818,31 @@ def test_unsupervised_elbo_stops_gradient_to_decoder_but_reaches_encoder(pusher_
     assert model.decoder.renderer.out.weight.grad.abs().max() > 0
 
 
+def test_refine_latent_recovers_the_latent_that_drew_the_frames(pusher_data):
+    """Frames drawn by the decoder itself from known z (and the next frames from a_t): iterative
+    inference from a perturbed start must land near those z, and leave the parameters alone."""
+    data, cam = pusher_data
+    torch.manual_seed(0)
+    model = make_p3(data, cam)
+    g = torch.Generator().manual_seed(1)
+    z_true = 0.5 * torch.randn(6, model.latent_dim, generator=g)
+    a = torch.as_tensor(data["action"][:6])
+    with torch.no_grad():
+        x, x_next = model.decoder(z_true[:, :model.dim_I], z_true[:, model.dim_I:], a, 0, True)
+    z_start = z_true + 0.15 * torch.randn(z_true.shape, generator=g)  # within a key point's reach
+    before = [p.detach().clone() for p in model.parameters()]
+    z = vae.refine_latent(model, x, x_next, a, steps=100, lr=0.02, batch_size=4, z_start=z_start)
+    err_start = (z_start - z_true)[:, :model.dim_I].norm(dim=1)
+    err = (z - z_true)[:, :model.dim_I].norm(dim=1)
+    assert (err < 0.25 * err_start).all(), (err, err_start)
+    assert all(torch.equal(p, q) for p, q in zip(model.parameters(), before))
+    assert all(p.grad is None for p in model.parameters())
+    # no steps: the start itself; by default the start is the encoder's mean
+    assert torch.equal(vae.refine_latent(model, x, steps=0, z_start=z_start), z_start)
+    with torch.no_grad():
+        assert torch.equal(vae.refine_latent(model, x, steps=0), model.encode(x))
+
+
 def test_physics_layer_has_no_trainable_parameters(pusher_data):
     data, cam = pusher_data
     model = make_p3(data, cam)

@@ -12,6 +12,7 @@ Paper: /work/shared/paper/pirig.tex, Sections 3.2-4.3.
   Eq. (10) L_Enhanced = alpha L + (1-alpha) U + lambda L_c           -> p3vae_objective
   Alg. 1 l.7 physics loss P_tau(z_I)                                 -> physics_loss
   (Skew-Fit) importance-sampled log p^(x)                            -> skew_log_p
+  (readout) z by Adam on log p(x, z) from the encoder's mean         -> refine_latent
 
 Interpretation (shared/DESIGN.md, "The p3-VAE"): z_I is the physical state one frame shows, in
 normalised units; f_I^theta is a trainable affine map (initialised to the identity) followed by
@@ -32,6 +33,7 @@ References (ideas and numbers only, no code copied):
   Jakab et al. 2018 (Gaussian key-point heat maps as a rendering bottleneck).
   Finn et al. 2016, Deep Spatial Autoencoders (spatial soft-argmax key points in the encoder).
   Shi et al. 2016, sub-pixel convolution (pixel_shuffle) for the renderer's output.
+  Kim et al. 2018, Semi-Amortized VAEs (refining the encoder's latent by gradient steps on the ELBO).
 """
 from __future__ import annotations
 
@@ -801,6 +803,50 @@ def p3vae_objective(model, batch):
     return loss, info
 
 
+def refine_latent(model, x, x_next=None, action=None, steps: int = 30, lr: float = 0.01,
+                  batch_size: int = 100, z_start=None, log=None):
+    """Iterative inference through the trained p3-VAE decoder -> (B, latent_dim).
+
+    The encoder q(z|x) (Eqs. 6-7) is an amortised guess of each frame's latent. From its mean this
+    takes `steps` Adam steps on z = [z_I, z_E] up the log joint of Eq. (5)'s generative model,
+        log p(x_t | z) [+ w_next log p(x_t+1 | F_1[f_I^theta(z_I), a_t], z_E)] + log N(z; 0, I),
+    the next-frame term when (x_next, action) are given: the MAP latent of the decoder near the
+    encoder's answer (the idea of semi-amortised VAEs, Kim et al. 2018). The decoder's parameters
+    are untouched: gradients are taken with respect to z alone. z_start (B, latent_dim) replaces the
+    encoder's mean as the start; steps = 0 returns the start. log: a progress line per batch.
+    """
+    x = as_image_tensor(x)
+    if z_start is None:
+        with torch.no_grad():
+            z_start = model.encode(x)
+    if steps <= 0:
+        return z_start
+    if x_next is not None:
+        x_next = as_image_tensor(x_next)
+        action = torch.as_tensor(action, dtype=torch.float32)
+    refined, t0 = [], time.time()
+    for i in range(0, len(x), batch_size):
+        rows = slice(i, i + batch_size)
+        z = z_start[rows].clone().requires_grad_(True)
+        opt = torch.optim.Adam([z], lr=lr)
+        for _ in range(steps):
+            with torch.enable_grad():
+                log_lik, log_lik_next = _decode_terms(
+                    model.decoder, model, x[rows], z[:, :model.dim_I], z[:, model.dim_I:],
+                    None if x_next is None else x_next[rows], None if action is None else action[rows])
+                log_joint = log_lik + std_normal_log_prob(z)
+                if log_lik_next is not None:
+                    log_joint = log_joint + model.w_next * log_lik_next
+                # rows are independent: the sum's gradient on row b is that frame's own gradient
+                z.grad, = torch.autograd.grad(-log_joint.sum(), z)
+            opt.step()
+        refined.append(z.detach())
+        if log is not None:
+            log(f"[refine_latent] {min(i + batch_size, len(x))}/{len(x)} frames, {steps} steps each, "
+                f"{time.time() - t0:.0f} s")
+    return torch.cat(refined)
+
+
 # ---------------------------------------------------------------------------------------------
 # Training (plumbing)
 # ---------------------------------------------------------------------------------------------
@@ -924,6 +970,9 @@ class DemoConfig:
     fine_encoder: bool = False       # p3-VAE with ConvEncoder(fine=True) (issue 3; off by default)
     hand_shadow: bool = False        # pickplace frames with envs' opt-in disc below the hand (issue 3)
     shadow_keypoint: bool = False    # ... and the p3-VAE's physics layer draws the disc's key point
+    refine_steps: int = 30           # (a) also after refine_latent's steps on the held-out frames; 0: off
+    p3_weights: str = ""             # start the p3-VAE from a demo's saved weights (same flags);
+                                     # with --seconds-p3 0 the demo only evaluates them
 
 
 def state_parts(state_names):
@@ -985,6 +1034,35 @@ def save_grid(path, rows, labels):
     plt.close(fig)
 
 
+def print_readout(title, y_hat, test, env, names):
+    """The demo's (a): mean readout error per part, along / across the view ray, and for the cube
+    where it rests and where the hand hides it."""
+    import envs
+
+    print(title)
+    for part, e in readout_errors(y_hat, test["state"], names).items():
+        unit = "rad" if part.startswith("q") else "m"
+        flag = "" if unit == "rad" or part == "grip" else ("  (target <= 0.01 m: met)" if e <= 0.01
+                                                         else "  (target <= 0.01 m: MISSED)")
+        print(f"    {part:6s} {e:.4f} {unit}{flag}")
+    centre, s = envs.camera_centre(env.camera_matrix()), test["state"]
+    for part, idx in state_parts(names).items():
+        if len(idx) == 3:  # where a single view is weak: along the view ray (issue 3)
+            along, across = ray_split(y_hat[:, idx] - s[:, idx], s[:, idx], centre)
+            print(f"    {part:6s} along the camera's view ray {along.mean():.4f} m, across it {across.mean():.4f} m")
+    if "cube_z" in names:
+        cube = state_parts(names)["cube"]
+        err = np.linalg.norm(y_hat[:, cube] - s[:, cube], axis=1)
+
+        def on(mask):  # the cube's mean error over the frames of mask (nan if there are none)
+            return f"{err[mask].mean() if mask.any() else float('nan'):.4f} m ({mask.sum()} frames)"
+
+        rest = s[:, names.index("cube_z")] <= envs.cube_rest_z(env.scene)
+        print(f"    cube resting on the table {on(rest)}, off it {on(~rest)}")
+        hid = envs.cube_visible_share(env, s) < 0.75  # one view cannot place a hidden cube
+        print(f"    cube where the hand hides over a quarter of it {on(hid)}, elsewhere {on(~hid)}")
+
+
 def run_demo(cfg: DemoConfig):
     import envs
 
@@ -1018,37 +1096,33 @@ def run_demo(cfg: DemoConfig):
         print("[P3VAE] held-out readout | " + " ".join(f"{k} {v:.4f}" for k, v in errs.items()))
         torch.save(model.state_dict(), weights)
 
+    if cfg.p3_weights:
+        try:
+            p3.load_state_dict(torch.load(cfg.p3_weights))
+        except RuntimeError as e:
+            raise ValueError(f"{cfg.p3_weights} does not fit this p3-VAE: pass the --fine-encoder / "
+                             f"--shadow-keypoint flags of the demo that saved it ({e})") from e
+        print(f"p3-VAE weights loaded from {cfg.p3_weights}")
     for model, secs in ((beta_vae, cfg.seconds_beta), (cvae, cfg.seconds_cvae), (p3, cfg.seconds_p3)):
-        train_vae(model, data, cfg.epochs, batch_size=cfg.batch_size, max_seconds=secs, seed=cfg.seed,
-                  on_epoch=readout_progress if model is p3 else None)
+        if secs > 0:  # 0: leave the model as it is (untrained, or the loaded p3-VAE)
+            train_vae(model, data, cfg.epochs, batch_size=cfg.batch_size, max_seconds=secs,
+                      seed=cfg.seed, on_epoch=readout_progress if model is p3 else None)
     if cfg.seconds_p3_low_lr > 0:  # Adam's steps at 1e-3 leave the readout noisy epoch to epoch
         train_vae(p3, data, cfg.epochs, batch_size=cfg.batch_size, lr=1e-4, seed=cfg.seed,
                   max_seconds=cfg.seconds_p3_low_lr, on_epoch=readout_progress, name="P3VAE lr 1e-4")
 
-    # (a) z_I readout on held-out frames: f_I^theta(mu_I(x)) against the simulator state
-    y_hat = held_out_state(p3)
-    print(f"(a) p3-VAE z_I readout, mean error per part on {cfg.test_frames} held-out frames:")
-    for part, e in readout_errors(y_hat, test["state"], names).items():
-        unit = "rad" if part.startswith("q") else "m"
-        flag = "" if unit == "rad" or part == "grip" else ("  (target <= 0.01 m: met)" if e <= 0.01
-                                                         else "  (target <= 0.01 m: MISSED)")
-        print(f"    {part:6s} {e:.4f} {unit}{flag}")
-    centre, s = envs.camera_centre(env.camera_matrix()), test["state"]
-    for part, idx in state_parts(names).items():
-        if len(idx) == 3:  # where a single view is weak: along the view ray (issue 3)
-            along, across = ray_split(y_hat[:, idx] - s[:, idx], s[:, idx], centre)
-            print(f"    {part:6s} along the camera's view ray {along.mean():.4f} m, across it {across.mean():.4f} m")
-    if "cube_z" in names:
-        cube = state_parts(names)["cube"]
-        err = np.linalg.norm(y_hat[:, cube] - s[:, cube], axis=1)
-
-        def on(mask):  # the cube's mean error over the frames of mask (nan if there are none)
-            return f"{err[mask].mean() if mask.any() else float('nan'):.4f} m ({mask.sum()} frames)"
-
-        rest = s[:, names.index("cube_z")] <= envs.cube_rest_z(envs.SCENE[cfg.env])
-        print(f"    cube resting on the table {on(rest)}, off it {on(~rest)}")
-        hid = envs.cube_visible_share(env, s) < 0.75  # one view cannot place a hidden cube
-        print(f"    cube where the hand hides over a quarter of it {on(hid)}, elsewhere {on(~hid)}")
+    # (a) z_I readout on held-out frames: f_I^theta(mu_I(x)) against the simulator state, then
+    # f_I^theta(z_I) of the latent refine_latent finds from there through the decoder
+    print_readout(f"(a) p3-VAE z_I readout (the encoder's mu_I), mean error per part on "
+                  f"{cfg.test_frames} held-out frames:", held_out_state(p3), test, env, names)
+    if cfg.refine_steps > 0:
+        t0 = time.time()
+        z = refine_latent(p3, test["image"], test["next_image"], test["action"], cfg.refine_steps, log=print)
+        with torch.no_grad():
+            y_refined = p3.physical_state(z).numpy()
+        print_readout(f"(a') the same after refine_latent ({cfg.refine_steps} Adam steps on z up log p(x_t, "
+                      f"x_t+1 | z, a_t) + log p(z) through the decoder; {time.time() - t0:.0f} s):",
+                      y_refined, test, env, names)
 
     # (b) physically valid share of prior samples, without and with the physics filter (SIR)
     g = torch.Generator().manual_seed(cfg.seed)
