@@ -380,6 +380,69 @@ def _hand_shadow_xml(s):
 # ----------------------------------------------------------------------------------------------
 # Base class
 # ----------------------------------------------------------------------------------------------
+class FrameRenderer:
+    """84x84 RGB frames of one model's fixed camera, drawn as `mujoco.Renderer` draws them.
+
+    The calls of `mujoco.Renderer.update_scene` + `render()` (mjv_updateScene, mjr_render into the
+    off-screen buffer, mjr_readPixels, rows flipped), so the frames are bit-identical (test_pirig
+    checks it), minus two costs of ~27 us a frame together (5% of a step + render, issue 2's
+    bench): `Renderer.render()` makes its GL context current on every frame (~17 us through
+    PyOpenGL's EGL), and handles depth and segmentation modes an RGB frame does not need. Here
+    the context is made current only when the calling thread's current EGL context is another
+    one (another renderer drew in between, or another thread), which asking EGL costs ~1 us;
+    off EGL (osmesa, glfw) it is made current on every frame.
+    """
+
+    def __init__(self, model, camera_id, size=IMAGE_SIZE):
+        self.model, self.size = model, size
+        self._gl = mujoco.GLContext(size, size)
+        self._make_current()
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._scene = mujoco.MjvScene(model, maxgeom=1000)
+        self._option, self._camera = mujoco.MjvOption(), mujoco.MjvCamera()
+        self._camera.type, self._camera.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, camera_id
+        self._rect = mujoco.MjrRect(0, 0, size, size)
+        self._pixels = np.empty((size, size, 3), np.uint8)
+
+    def _make_current(self):
+        self._gl.make_current()
+        self._egl = _egl_current_address() or None  # None off EGL: every frame makes it current
+
+    def render(self, data):
+        if self._context is None:
+            raise RuntimeError("render() after close()")
+        if self._egl is None or _egl_current_address() != self._egl:
+            self._make_current()
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        mujoco.mjr_render(self._rect, self._scene, self._context)
+        mujoco.mjr_readPixels(self._pixels, None, self._rect, self._context)
+        return self._pixels[::-1].copy()  # OpenGL's rows run bottom-up
+
+    def close(self):
+        if self._context is not None:
+            with self._gl.as_current():  # the GL objects are freed in their own context
+                self._context.free()
+            self._gl.free()
+            self._context = self._gl = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # at interpreter exit the GL display may already be gone
+            pass
+
+
+def _egl_current_address():
+    """Address of the calling thread's current EGL context (0 for none), or None when mujoco
+    renders through another backend (MUJOCO_GL=osmesa or glfw)."""
+    if mujoco.GLContext.__module__ != "mujoco.egl":
+        return None
+    from OpenGL import EGL  # PyOpenGL, a dependency of mujoco; its EGL backend imports it too
+    return getattr(EGL.eglGetCurrentContext(), "address", 0) or 0
+
+
 class GoalEnv:
     """Gymnasium-style goal env on one MuJoCo scene, rendered off-screen to 84x84 uint8.
 
@@ -446,10 +509,10 @@ class GoalEnv:
     def _get_renderer(self):
         if self._renderer is None:
             try:
-                self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+                self._renderer = FrameRenderer(self.model, self._camera)
             except Exception as e:  # no usable OpenGL: say how to get one
                 raise RuntimeError(
-                    f"cannot create an off-screen OpenGL context for mujoco.Renderer "
+                    f"cannot create an off-screen OpenGL context for mujoco's renderer "
                     f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {e}. Use MUJOCO_GL=egl (Debian "
                     f"packages libegl1 and libgl1-mesa-dri) or MUJOCO_GL=osmesa (package "
                     f"libosmesa6); set it before importing mujoco.") from e
@@ -461,9 +524,7 @@ class GoalEnv:
         if state is not None:
             d = self._scratch
             self._write(d, self._check_state(state))
-        r = self._get_renderer()
-        r.update_scene(d, camera=self._camera)
-        return r.render()
+        return self._get_renderer().render(d)
 
     def render_goal(self, goal):
         """Image of the scene set to `goal` (via goal_to_state); the running episode is unchanged."""
@@ -534,7 +595,8 @@ class GoalEnv:
 
     def _check_action(self, action):
         a = np.asarray(action, dtype=np.float64)
-        if a.shape != (self.action_dim,) or not np.isfinite(a).all():
+        # math.isfinite over the few Python floats: ~5x faster than np.isfinite(a).all() here
+        if a.shape != (self.action_dim,) or not all(map(math.isfinite, a.tolist())):
             raise ValueError(f"{self.name}: action must be a finite array of shape ({self.action_dim},) "
                              f"in [-1, 1]; got shape {a.shape} with values {np.asarray(action).ravel()[:8]}")
         return np.minimum(np.maximum(a, -1.0), 1.0)  # out-of-range actions are clipped
@@ -581,7 +643,10 @@ class GoalEnv:
 
     def compute_reward(self, achieved_goal, desired_goal, info=None):
         """-||achieved_goal - desired_goal||_2 over the last axis (step reward and Oracle reward)."""
-        return -np.linalg.norm(np.asarray(achieved_goal) - np.asarray(desired_goal), axis=-1)
+        d = np.asarray(achieved_goal) - np.asarray(desired_goal)
+        if d.ndim == 1:  # one goal (the step reward): a float, without np.linalg.norm's overhead
+            return -_norm(d)
+        return -np.linalg.norm(d, axis=-1)
 
     # -- validity ------------------------------------------------------------------------------
     def violations(self, state):
@@ -1188,7 +1253,7 @@ def bench(names=ENVS, n=1000, blocks=10, log=print):
         env = make(name)
         actions = np.random.default_rng(0).uniform(-1, 1, (n, env.action_dim))
         env.reset(seed=0)
-        renderer = env._get_renderer()
+        renderer = mujoco.Renderer(env.model, IMAGE_SIZE, IMAGE_SIZE)  # the bare reference
         m = n // blocks
 
         def step_render(i0):
@@ -1209,8 +1274,7 @@ def bench(names=ENVS, n=1000, blocks=10, log=print):
         def physics_render(i0):  # the floor of step+render: no action checks, state, reward or info
             for i in range(i0, i0 + m):
                 env._advance(np.clip(actions[i], -1, 1))
-                renderer.update_scene(env.data, camera=env._camera)
-                renderer.render()
+                env.render()
 
         rates = {f: [] for f in (step_render, step_only, bare, physics_render)}
         cpu = {f: [] for f in rates}
@@ -1229,6 +1293,7 @@ def bench(names=ENVS, n=1000, blocks=10, log=print):
         log(f"{name:9s}  step+render {with_render:7.0f}/s  step only {no_render:7.0f}/s  "
             f"bare render {bare_rate:7.0f}/s  ratio {with_render / bare_rate:.2f} (CPU time: {cpu_ratio:.2f}; "
             f"physics + render alone: {floor / bare_rate:.2f})")
+        renderer.close()
         env.close()
     return rows
 

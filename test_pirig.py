@@ -16,6 +16,7 @@ import torch
 
 import agent
 import envs
+import mujoco
 import physics
 import pirig
 import run_all
@@ -62,6 +63,31 @@ def test_frame_shape_dtype_and_parts_visible(all_envs, name):
         assert _mask(img, colour).sum() >= 4, f"{name}: no {colour} part visible"
     assert obs["state"].shape == (env.state_dim,) and obs["state"].dtype == np.float32
     assert obs["achieved_goal"].shape == obs["desired_goal"].shape == (env.goal_dim,)
+
+
+@pytest.mark.parametrize("name", envs.ENVS)
+def test_frames_equal_mujoco_renderer_also_after_another_context_drew(all_envs, name):
+    """envs.FrameRenderer skips Renderer.render()'s make_current while its EGL context is still
+    current: its frames must equal mujoco.Renderer's bit for bit, also when a context of another
+    scene drew just before (drawing there would use the wrong GL objects) and when none is current."""
+    env = all_envs[name]
+    other = all_envs["pusher" if name != "pusher" else "reacher"]
+    reference, elsewhere = (mujoco.Renderer(e.model, 84, 84) for e in (env, other))
+
+    def draw(renderer, e):
+        renderer.update_scene(e.data, camera=e._camera)
+        return renderer.render()
+
+    env.reset(seed=5)
+    draw(elsewhere, other)
+    for a in np.random.default_rng(2).uniform(-1, 1, (4, env.action_dim)):
+        image = env.step(a)[0]["image"]  # drawn right after the other scene's context drew
+        assert np.array_equal(image, draw(reference, env))
+        draw(elsewhere, other)
+        assert np.array_equal(env.render(), image)
+    elsewhere.close()  # frees its context: none is current
+    assert np.array_equal(env.render(), image)
+    reference.close()
 
 
 @pytest.mark.parametrize("name", envs.ENVS)
@@ -139,6 +165,19 @@ def test_unknown_env_name_lists_valid_names():
     with pytest.raises(ValueError) as err:
         envs.make("cartpole")
     assert "cartpole" in str(err.value) and all(n in str(err.value) for n in envs.ENVS)
+
+
+def test_no_usable_gl_names_mujoco_gl_and_the_packages(monkeypatch):
+    def no_gl(*args):
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(mujoco, "GLContext", no_gl)
+    env = envs.make("reacher")
+    with pytest.raises(RuntimeError) as err:
+        env.reset(seed=0)
+    message = str(err.value)
+    assert "MUJOCO_GL" in message and "libosmesa6" in message and "libegl1" in message
+    assert env.reset(seed=0, render=False)[0]["image"] is None  # the state-only path needs no GL
 
 
 @pytest.mark.parametrize("name", envs.ENVS)
