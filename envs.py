@@ -394,7 +394,7 @@ class FrameRenderer:
     """
 
     def __init__(self, model, camera_id, size=IMAGE_SIZE):
-        self.model, self.size = model, size
+        self.model = model
         self._gl = mujoco.GLContext(size, size)
         self._make_current()
         self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
