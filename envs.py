@@ -396,6 +396,7 @@ class FrameRenderer:
     def __init__(self, model, camera_id, size=IMAGE_SIZE):
         self.model = model
         self._gl = mujoco.GLContext(size, size)
+        self._EGL = _egl_api(self._gl)
         self._make_current()
         self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
@@ -407,12 +408,12 @@ class FrameRenderer:
 
     def _make_current(self):
         self._gl.make_current()
-        self._egl = _egl_current_address() or None  # None off EGL: every frame makes it current
+        self._egl = _egl_current_address(self._EGL)  # None off EGL: every frame makes it current
 
     def render(self, data):
         if self._context is None:
             raise RuntimeError("render() after close()")
-        if self._egl is None or _egl_current_address() != self._egl:
+        if self._egl is None or _egl_current_address(self._EGL) != self._egl:
             self._make_current()
         mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera,
                                mujoco.mjtCatBit.mjCAT_ALL, self._scene)
@@ -434,13 +435,17 @@ class FrameRenderer:
             pass
 
 
-def _egl_current_address():
-    """Address of the calling thread's current EGL context (0 for none), or None when mujoco
-    renders through another backend (MUJOCO_GL=osmesa or glfw)."""
-    if mujoco.GLContext.__module__ != "mujoco.egl":
+def _egl_api(gl):
+    """PyOpenGL's EGL module when `gl` is an EGL context (MUJOCO_GL=egl), else None."""
+    if type(gl).__module__ != "mujoco.egl":
         return None
     from OpenGL import EGL  # PyOpenGL, a dependency of mujoco; its EGL backend imports it too
-    return getattr(EGL.eglGetCurrentContext(), "address", 0) or 0
+    return EGL
+
+
+def _egl_current_address(EGL):
+    """Address of the calling thread's current EGL context, or None (no EGL or none current)."""
+    return None if EGL is None else getattr(EGL.eglGetCurrentContext(), "address", None) or None
 
 
 class GoalEnv:
