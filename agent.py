@@ -1,18 +1,17 @@
 """Goal-conditioned TD3 with a HER replay buffer: the learner every PI-RIG method shares.
 
-Implements the goal-conditioned Q-learning of the paper's Section 3.1: the Bellman error
-L_Q of Eq. (2), with TD3's clipped double-Q target standing in for the max over a'. The
-actor and the twin critics take [observation, goal]; both may be true states (Oracle) or
-VAE latents (RIG, Skew-Fit, CC-RIG, PI-RIG). This module does not know which method it serves:
-the caller passes the reward function and the "env" goal sampler to the buffer.
+Implements the goal-conditioned Q-learning of the paper's Section 3.1: the Bellman error L_Q of
+Eq. (2), with TD3's clipped double-Q target standing in for the max over a'. The actor and the
+twin critics take [observation, goal], true states (Oracle) or VAE latents (RIG, Skew-Fit,
+CC-RIG, PI-RIG); the caller passes the reward function and the "env" goal sampler to the buffer.
 
 Contents, top to bottom
-- `TD3Config`            hyperparameters (one help line each; the CLI is built from it).
+- `arg`, `TD3Config`     a config field with its help line; the hyperparameters (one help line each).
 - `Normalizer`           running mean/std of observations and goals (HER's o_norm / g_norm).
 - `td3_backup`, `critic_loss`, `actor_loss`, `polyak_update`   the TD3 math, module-level.
 - `TD3`                  networks, optimisers, `act`, `explore`, `update`, state dicts.
 - `HERBuffer`            whole-episode storage, goal relabelling, optional uint8 images.
-- `train_oracle`, CLI    the state-based Oracle: `python agent.py --oracle reacher --steps 20000`.
+- `oracle_goal_index`    the part of the env goal the state-based Oracle is given.
 
 References
 - TD3: S. Fujimoto, H. van Hoof, D. Meger, "Addressing Function Approximation Error in
@@ -25,16 +24,10 @@ References
   [400, 300] networks, 4000 random steps; rlkit's `TD3Trainer` defaults give gamma 0.99,
   tau 0.005, policy delay 2, target noise 0.2 clipped at 0.5, Adam 1e-3 for both nets.
 
-Traps flagged where they happen: time-limit truncation is not a terminal (we bootstrap through
-it; `done` is the true terminal only), target actions are clipped to the action box, `obs =
-next_obs` after every env step, evaluation uses its own seeds and a deterministic policy.
+Two traps are flagged where they happen: time-limit truncation is not a terminal (`done` is the
+true terminal only, so a cut episode bootstraps), and target actions are clipped to the action box.
 """
-import argparse
 import copy
-import dataclasses
-import functools
-import inspect
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,25 +35,17 @@ import torch
 import torch.nn as nn
 
 
-def set_seed(seed):
-    """Seed numpy's global state and torch; returns a numpy Generator for the caller."""
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    return np.random.default_rng(seed)
-
-
 # --------------------------------------------------------------------------- config
 def arg(default, help):
-    """A config field with its one-line help (shown by --help)."""
+    """A dataclass field with its one-line help (metadata["help"], shown by a CLI's --help)."""
     return field(default=default, metadata=dict(help=help))
 
 
 @dataclass
 class TD3Config:
-    """TD3 + HER hyperparameters; sources in brackets. Sizes chosen for a 2-core CPU (one thread):
-    128x128 nets run ~330 updates/s at batch 256 vs ~170 for 256x256 and ~110 for rlkit's 400x300,
-    and reached the same reacher Oracle distance (0.010 vs 0.009 at 20k steps). One update per env
-    step (rlkit: 4 at batch 128) keeps an Oracle run of 100k steps near 8 minutes on one core.
+    """TD3 + HER hyperparameters; sources in brackets. Sizes are chosen for a CPU thread: 128x128
+    nets update about twice as fast as 256x256 and three times as fast as rlkit's 400x300 at batch
+    256, and one update per env step (rlkit: 4 at batch 128) keeps a 100k-step run to minutes.
     """
     hidden: tuple = arg((128, 128), "hidden layer sizes of the actor and of each critic (rlkit RIG: 400 300)")
     gamma: float = arg(0.99, "discount (rlkit RIG; TD3)")
@@ -70,8 +55,6 @@ class TD3Config:
     policy_delay: int = arg(2, "critic updates per actor and target update (TD3)")
     target_noise: float = arg(0.2, "std of the target policy smoothing noise (TD3)")
     noise_clip: float = arg(0.5, "the smoothing noise is clipped to +-noise_clip (TD3)")
-    q_max: float = arg(None, "cap of the TD3 target (0: rewards are -distance <= 0; HER clips to [-1/(1-gamma), 0])")
-    action_l2: float = arg(0.0, "weight of mean(a^2) in the actor loss (HER baselines: 1.0)")
     normalize: bool = arg(True, "running mean/std normalisation of obs and goal, clipped (HER)")
     norm_clip: float = arg(100.0, "normalised inputs are clipped to +-norm_clip (HER: 5, see Normalizer)")
     batch_size: int = arg(256, "transitions per gradient step (rlkit RIG: 128)")
@@ -81,7 +64,6 @@ class TD3Config:
     random_eps: float = arg(0.1, "probability of a uniform-random action while exploring (HER: 0.3)")
     capacity: int = arg(1_000_000, "replay capacity in transitions (rlkit RIG: 1e6)")
     fractions: tuple = arg((0.1, 0.5, 0.4), "relabel goal shares rollout / env / future (rlkit RIG)")
-    seed: int = arg(0, "seed of torch and of the agent's exploration rng")
 
 
 # --------------------------------------------------------------------------- networks
@@ -89,11 +71,8 @@ def mlp(sizes, out_act=None):
     """Fully connected ReLU net; `sizes` = (in, hidden..., out)."""
     layers = []
     for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    if out_act is not None:
-        layers.append(out_act)
+        layers += [nn.Linear(sizes[i], sizes[i + 1]), nn.ReLU()]
+    layers[-1:] = [] if out_act is None else [out_act]  # no ReLU after the output layer
     return nn.Sequential(*layers)
 
 
@@ -105,7 +84,7 @@ class Actor(nn.Module):
         self.net = mlp((in_dim, *hidden, action_dim), nn.Tanh())
 
     def forward(self, x):
-        return self.net(x)
+        return self.net(x)  # (B, X) -> (B, A)
 
 
 class Critic(nn.Module):
@@ -120,14 +99,12 @@ class Critic(nn.Module):
 
 
 class Normalizer(nn.Module):
-    """Running mean/std of a vector input; x -> clip((x - mean) / std, +-clip).
-
-    As HER's o_norm/g_norm (std floored at eps = 1e-2). TD3.update feeds it the obs and goals
-    of every training batch, so the statistics follow the relabelled training distribution,
-    and `act` uses the same statistics; `enabled=False` makes it the identity.
-    HER clips at 5 std; our default is 100: with a fixed nominal reset an object coordinate's
-    std is first only the reset noise (pusher puck: ~6 mm), so a 5-std clip would hide every
-    displacement beyond ~3 cm from the critic until enough pushes were in the buffer.
+    """Running mean/std of a vector input; x -> clip((x - mean) / std, +-clip), as HER's o_norm /
+    g_norm (std floored at eps = 1e-2); `enabled=False` makes it the identity. TD3.update feeds it
+    the obs and goals of every training batch (the relabelled training distribution) and `act` uses
+    the same statistics. HER clips at 5 std, our default at 100: with a fixed nominal reset an
+    object coordinate's std is first only the reset noise (pusher puck: ~6 mm), so a 5-std clip
+    would hide every displacement beyond ~3 cm from the critic until enough pushes were stored.
     """
 
     def __init__(self, dim, clip=100.0, eps=1e-2, enabled=True):
@@ -160,19 +137,13 @@ class Normalizer(nn.Module):
 
 
 # --------------------------------------------------------------------------- TD3 math
-def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip,
-               eps=None, q_max=None):
-    """TD3's target for Eq. (2): r + gamma (1 - d) min_i Q_targ_i(s', g, a'~).
-
-    a'~ = clip(pi_targ(s', g) + clip(target_noise * eps, +-noise_clip), -1, 1) with
-    eps ~ N(0, I) (target policy smoothing, Fujimoto et al. 2018, Sec. 5.3); the min of the
-    twin target critics is the clipped double-Q estimate (Sec. 4.2) that replaces
-    max_a' Q(s', a', g) of Eq. (2).
-    `done` is the TRUE terminal only: a time-limit cut must bootstrap (done = 0).
-    `eps` may be given (tests); otherwise it is drawn with torch's global generator.
-    `q_max` (if given) caps the target: every reward here is -distance <= 0, so no return exceeds 0
-    (HER clips its targets to the range of possible returns the same way).
-    """
+def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None):
+    """TD3's target for Eq. (2): r + gamma (1 - d) min_i Q_targ_i(s', g, a'~), with
+    a'~ = clip(pi_targ(s', g) + clip(target_noise * eps, +-noise_clip), -1, 1), eps ~ N(0, I)
+    (target policy smoothing, Fujimoto et al. 2018, Sec. 5.3); the min of the twin target critics
+    is the clipped double-Q estimate (Sec. 4.2) that replaces max_a' Q(s', a', g) of Eq. (2).
+    `done` is the TRUE terminal only: a time-limit cut must bootstrap (done = 0). `eps` may be
+    given (tests); otherwise it is drawn with torch's global generator."""
     with torch.no_grad():
         a_targ = pi_targ(next_x)
         if eps is None:
@@ -182,39 +153,28 @@ def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_no
         a2 = (a_targ + epsilon).clamp(-1.0, 1.0)
         # Clipped double-Q: the smaller of the twin target critics
         q_pi_targ = torch.min(q1_targ(next_x, a2), q2_targ(next_x, a2))
-        backup = reward + gamma * (1.0 - done) * q_pi_targ
-        return backup if q_max is None else backup.clamp(max=q_max)
+        return reward + gamma * (1.0 - done) * q_pi_targ
 
 
-def critic_loss(batch, q1, q2, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None,
-                q_max=None):
-    """L_Q of Eq. (2) for both critics: mean (Q_i(s, a, g) - backup)^2, i = 1, 2 (TD3).
-
-    `batch` holds torch tensors obs (B, O), goal (B, G), action (B, A), reward (B,),
-    next_obs (B, O), done (B,), already normalised. Returns (loss, info) with the backup.
-    """
+def critic_loss(batch, q1, q2, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None):
+    """L_Q of Eq. (2) for both critics: mean (Q_i(s, a, g) - backup)^2, i = 1, 2 (TD3). `batch`
+    holds torch tensors obs (B, O), goal (B, G), action (B, A), reward (B,), next_obs (B, O),
+    done (B,), already normalised. Returns (loss, info) with the backup."""
     x = torch.cat([batch["obs"], batch["goal"]], dim=-1)            # (B, O+G)
     next_x = torch.cat([batch["next_obs"], batch["goal"]], dim=-1)  # (B, O+G)
     backup = td3_backup(next_x, batch["reward"], batch["done"], pi_targ, q1_targ, q2_targ,
-                        gamma, target_noise, noise_clip, eps, q_max)
+                        gamma, target_noise, noise_clip, eps)
     q1_val, q2_val = q1(x, batch["action"]), q2(x, batch["action"])
-    loss_q1 = ((q1_val - backup) ** 2).mean()
-    loss_q2 = ((q2_val - backup) ** 2).mean()
-    loss = loss_q1 + loss_q2
-    info = dict(loss_q=loss.detach(), q1=q1_val.detach(), q2=q2_val.detach(), backup=backup)
-    return loss, info
+    loss = ((q1_val - backup) ** 2).mean() + ((q2_val - backup) ** 2).mean()
+    return loss, dict(loss_q=loss.detach(), q1=q1_val.detach(), q2=q2_val.detach(), backup=backup)
 
 
-def actor_loss(batch, pi, q1, action_l2=0.0):
-    """Deterministic policy gradient objective of TD3: -mean Q_1(s, pi(s, g), g) + l2 mean(pi^2).
-
-    Maximises the first critic's estimate of Eq. (1)'s return; the optional action penalty is
-    HER's (Andrychowicz et al. 2017, appendix: action_l2 = 1). Returns (loss, info).
-    """
+def actor_loss(batch, pi, q1):
+    """TD3's deterministic policy gradient objective -mean Q_1(s, pi(s, g), g): the actor maximises
+    the first critic's estimate of Eq. (1)'s return. Returns (loss, info)."""
     x = torch.cat([batch["obs"], batch["goal"]], dim=-1)  # (B, O+G)
-    a = pi(x)
-    q_pi = q1(x, a)
-    loss = -q_pi.mean() + action_l2 * (a ** 2).mean()
+    q_pi = q1(x, pi(x))
+    loss = -q_pi.mean()
     return loss, dict(loss_pi=loss.detach(), q_pi=q_pi.detach())
 
 
@@ -227,13 +187,13 @@ def polyak_update(target, source, tau):
 
 # --------------------------------------------------------------------------- agent
 class TD3:
-    """Goal-conditioned TD3 (Fujimoto et al. 2018) on x = [obs, goal]."""
+    """Goal-conditioned TD3 (Fujimoto et al. 2018) on x = [obs, goal]. The networks are initialised
+    from torch's global generator (the caller seeds it); `seed` seeds the exploration rng."""
 
-    def __init__(self, obs_dim, goal_dim, action_dim, cfg=None):
+    def __init__(self, obs_dim, goal_dim, action_dim, cfg=None, seed=0):
         self.cfg = cfg = cfg or TD3Config()
         self.obs_dim, self.goal_dim, self.action_dim = obs_dim, goal_dim, action_dim
-        torch.manual_seed(cfg.seed)
-        self.rng = np.random.default_rng(cfg.seed)  # exploration noise only
+        self.rng = np.random.default_rng(seed)  # exploration noise only
         in_dim = obs_dim + goal_dim
         self.pi = Actor(in_dim, action_dim, cfg.hidden)
         self.q1 = Critic(in_dim, action_dim, cfg.hidden)
@@ -243,7 +203,7 @@ class TD3:
             m.requires_grad_(False)
         self.obs_norm = Normalizer(obs_dim, cfg.norm_clip, enabled=cfg.normalize)
         self.goal_norm = Normalizer(goal_dim, cfg.norm_clip, enabled=cfg.normalize)
-        # fused Adam: same update rule, one kernel per step (measured ~25% faster updates on this CPU)
+        # fused Adam: the same update rule in one kernel per step (faster on a CPU)
         self.pi_opt = torch.optim.Adam(self.pi.parameters(), lr=cfg.lr_actor, fused=True)
         self.q_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr_critic, fused=True)
         self.n_updates = 0
@@ -251,9 +211,7 @@ class TD3:
     @torch.no_grad()
     def act(self, obs, goal, noise_std=0.0):
         """pi(obs, goal) (+ N(0, noise_std^2)) clipped to [-1, 1]; numpy (.., O), (.., G) -> (.., A).
-
-        The nets have no dropout or batch norm, so no train/eval mode switch is needed.
-        """
+        The nets have no dropout or batch norm, so no train/eval mode switch is needed."""
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         g = torch.as_tensor(np.asarray(goal, dtype=np.float32))
         x = torch.cat([self.obs_norm(o), self.goal_norm(g)], dim=-1)  # (.., O+G)
@@ -279,7 +237,7 @@ class TD3:
         b["goal"] = self.goal_norm(b["goal"])
         # Critic step on Eq. (2) with the clipped double-Q target
         loss_q, info_q = critic_loss(b, self.q1, self.q2, self.pi_targ, self.q1_targ, self.q2_targ,
-                                     cfg.gamma, cfg.target_noise, cfg.noise_clip, q_max=cfg.q_max)
+                                     cfg.gamma, cfg.target_noise, cfg.noise_clip)
         self.q_opt.zero_grad(set_to_none=True)
         loss_q.backward()
         self.q_opt.step()
@@ -287,7 +245,7 @@ class TD3:
         # Delayed actor and target updates
         if self.n_updates % cfg.policy_delay == 0:
             self.q1.requires_grad_(False)  # the actor step must not move the critic
-            loss_pi, info_pi = actor_loss(b, self.pi, self.q1, cfg.action_l2)
+            loss_pi, info_pi = actor_loss(b, self.pi, self.q1)
             self.pi_opt.zero_grad(set_to_none=True)
             loss_pi.backward()
             self.pi_opt.step()
@@ -298,39 +256,36 @@ class TD3:
         self.n_updates += 1
         return info
 
+    PARTS = ("pi", "q1", "q2", "pi_targ", "q1_targ", "q2_targ", "obs_norm", "goal_norm", "pi_opt", "q_opt")
+
     def state_dict(self):
-        names = ("pi", "q1", "q2", "pi_targ", "q1_targ", "q2_targ", "obs_norm", "goal_norm", "pi_opt", "q_opt")
-        return {**{n: getattr(self, n).state_dict() for n in names}, "n_updates": self.n_updates}
+        return {**{n: getattr(self, n).state_dict() for n in self.PARTS}, "n_updates": self.n_updates}
 
     def load_state_dict(self, state):
-        for n, s in state.items():
-            if n == "n_updates":
-                self.n_updates = s
-            else:
-                getattr(self, n).load_state_dict(s)
+        for n in self.PARTS:
+            getattr(self, n).load_state_dict(state[n])
+        self.n_updates = state["n_updates"]
 
 
 # --------------------------------------------------------------------------- HER buffer
 class HERBuffer:
     """Replay of whole episodes with hindsight goal relabelling (HER; rlkit's RIG buffer).
 
-    Each sampled transition (s_t, a_t, s_{t+1}) gets its goal from one of three sources,
-    with probabilities `fractions` = (rollout, env, future):
+    Each sampled transition (s_t, a_t, s_{t+1}) gets its goal from one of three sources, with
+    probabilities `fractions` = (rollout, env, future):
     - rollout: the goal the episode was collected with at step t;
     - env:     a fresh goal from `env_goal_sampler(n, rng)` (Oracle: env goals; latent methods:
                VAE prior samples / their own sampler);
     - future:  the achieved goal of a uniformly drawn later step t' in [t+1, T] of the same
                episode (t' = t+1 is s_{t+1}, t' = T the final observation).
     Without a sampler the env share is dropped and the other two are renormalised, e.g.
-    (0.1, 0.5, 0.4) -> (0.2, 0, 0.8), which is HER's future strategy with k = 4.
-    The reward is ALWAYS recomputed: reward = reward_fn(achieved_goal_{t+1}, goal), so a
-    relabelled transition is rewarded exactly as the caller's compute_reward would.
-    `done` is the stored true terminal flag of step t (time-limit truncation is not one).
+    (0.1, 0.5, 0.4) -> (0.2, 0, 0.8), which is HER's future strategy with k = 4. The reward is
+    ALWAYS recomputed, reward_fn(achieved_goal_{t+1}, goal), so a relabelled transition is
+    rewarded as the caller's compute_reward would; `done` is the stored true terminal of step t.
 
-    Capacity is in transitions; storage is (capacity // horizon) episode slots used as a ring.
-    With `image_shape`, one uint8 image per observation is kept (Skew-Fit): `images[e, t]` is
-    the frame whose encoding is `obs[e, t]`; `frame_index()` lists the stored (e, t) pairs
-    and `relabel_all(encode_fn)` re-encodes every stored frame.
+    Capacity is in transitions, stored as (capacity // horizon) episode slots used as a ring.
+    With `image_shape`, one uint8 image per observation is kept (Skew-Fit): `images[e, t]` is the
+    frame encoded as `obs[e, t]`; `frame_index()` lists the stored (e, t), `relabel_all` re-encodes.
     """
 
     def __init__(self, obs_dim, goal_dim, action_dim, horizon, capacity, reward_fn,
@@ -429,241 +384,17 @@ class HERBuffer:
 
 
 # --------------------------------------------------------------------------- Oracle
-def render_free(fn):
-    """env.step / env.reset without rendering if envs offers a `render` flag (the Oracle needs no image)."""
-    if "render" in inspect.signature(fn).parameters:
-        return functools.partial(fn, render=False)
-    return fn
-
-
 ORACLE_GOALS = ("object", "state")
 
 
 def oracle_goal_index(env, goal="object"):
     """Which part of the env's goal vector the Oracle is given and rewarded on.
 
-    "state": all of it, s_g = [hand, object] (DESIGN.md: reward -||s - s_g||). "object": only the
-    object part (env.object_index), reward -||object - object_g||, the quantity Table 1 scores.
-    With the hand in the goal our Oracle settles in the hand-only optimum on pusher and
-    pick-and-place (README, "The Oracle"); the reacher's goal is its object, so both are equal.
+    "state": all of it, s_g = [hand, object], reward -||s - s_g||. "object": only the object part
+    (env.object_index), reward -||object - object_g||, the quantity Table 1 scores. With the hand
+    in the goal, the Oracle tends to settle in the hand-only optimum on pusher and pick-and-place;
+    the reacher's goal is its object, so both are equal there.
     """
     if goal not in ORACLE_GOALS:
         raise ValueError(f"oracle goal must be one of {', '.join(ORACLE_GOALS)}; got {goal!r}")
     return env.object_index if goal == "object" else np.arange(env.goal_dim)
-
-
-def evaluate(env, agent, n_episodes, eval_seed, obs_key="state", goal_index=None):
-    """Deterministic policy on fixed goals (env.reset(seed=eval_seed + i)); last-step metrics.
-    `goal_index` selects the part of the env goal the agent was trained on (None: all of it)."""
-    dist, hand, success = [], [], []
-    step_fn, reset_fn = render_free(env.step), render_free(env.reset)
-    for i in range(n_episodes):
-        obs, info = reset_fn(seed=eval_seed + i)
-        goal = obs["desired_goal"] if goal_index is None else obs["desired_goal"][goal_index]
-        for _ in range(env.max_episode_steps):
-            a = agent.act(obs[obs_key], goal)
-            obs, _, terminated, truncated, info = step_fn(a)
-            if terminated or truncated:
-                break
-        dist.append(info["object_distance"])
-        hand.append(info["hand_distance"])
-        success.append(float(info["success"]))
-    return dict(object_distance=float(np.mean(dist)), hand_distance=float(np.mean(hand)),
-                success=float(np.mean(success)))
-
-
-def train_oracle(env_name, steps, cfg=None, epoch_steps=1000, eval_episodes=20, eval_seed=10_000,
-                 goal_pool=10_000, goal="object", explore_starts=0.5, log=print):
-    """State-based Oracle: TD3 + HER on (state, true goal) with reward -||ag - g|| (env.compute_reward)
-    on the part of the goal that `goal` selects (oracle_goal_index: "object" or the whole "state").
-    A share `explore_starts` of the training episodes starts from env.reset(explore=True), the rest
-    (and every evaluation episode) from the nominal reset.
-
-    One epoch = `epoch_steps` env steps of collection (after each episode, `updates_per_step`
-    gradient steps per env step, from the first full batch on, also during the uniform-random
-    `start_steps`) followed by an evaluation on fixed goals. The "env" relabel goals are drawn
-    from a pool of `goal_pool` env.sample_goal() goals drawn once (a Python call per goal inside
-    every batch would cost as much as the update). Returns dict(history, final, agent).
-    """
-    import envs  # only the Oracle needs the simulator
-    cfg = cfg or TD3Config()
-    torch.set_num_threads(1)
-    rng = set_seed(cfg.seed)
-    env = envs.make(env_name)
-    step_fn, reset_fn = render_free(env.step), render_free(env.reset)
-    gi = oracle_goal_index(env, goal)  # the goal part the Oracle sees and is rewarded on
-    pool = np.stack([env.sample_goal(rng)[gi] for _ in range(goal_pool)]).astype(np.float32)
-    agent = TD3(env.state_dim, len(gi), env.action_dim, cfg)
-    buf = HERBuffer(env.state_dim, len(gi), env.action_dim, env.max_episode_steps,
-                    min(cfg.capacity, steps + env.max_episode_steps), env.compute_reward,
-                    env_goal_sampler=lambda n, r: pool[r.integers(len(pool), size=n)],
-                    fractions=cfg.fractions)
-    T = env.max_episode_steps
-    clock = dict(env=0.0, act=0.0, update=0.0, eval=0.0)
-    history, t_env, n_upd, owed, epoch = [], 0, 0, 0.0, 0
-    t_start = t_epoch = time.perf_counter()
-    steps_epoch0, upd_epoch0, upd_time0 = 0, 0, 0.0
-    while t_env < steps:
-        # Collect one episode (uniform random actions for the first start_steps)
-        obs, _ = reset_fn(seed=int(rng.integers(2 ** 31)), explore=bool(rng.random() < explore_starts))
-        o, ag, acts, term = [obs["state"]], [obs["achieved_goal"][gi]], [], []
-        g = obs["desired_goal"][gi]
-        for _ in range(T):
-            t0 = time.perf_counter()
-            if t_env < cfg.start_steps:
-                a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
-            else:
-                a = agent.explore(obs["state"], g)
-            t1 = time.perf_counter()
-            obs, _, terminated, truncated, _ = step_fn(a)  # obs = next_obs
-            clock["act"] += t1 - t0
-            clock["env"] += time.perf_counter() - t1
-            o.append(obs["state"]), ag.append(obs["achieved_goal"][gi]), acts.append(a), term.append(terminated)
-            t_env += 1
-            if terminated or truncated:
-                break
-        # Only `terminated` is stored as done: the time-limit cut (truncated) bootstraps
-        buf.add_episode(np.stack(o), np.stack(ag), np.stack(acts), g, terminated=term)
-        # Gradient steps owed for this episode's env steps, once a full batch is stored
-        t0 = time.perf_counter()
-        if len(buf) >= cfg.batch_size:
-            owed += cfg.updates_per_step * len(acts)
-            while owed >= 1:
-                agent.update(buf.sample(cfg.batch_size, rng))
-                owed -= 1
-                n_upd += 1
-        clock["update"] += time.perf_counter() - t0
-        # End of epoch: evaluation on fixed goals, progress line
-        if t_env // epoch_steps > epoch or t_env >= steps:
-            epoch += 1
-            t0 = time.perf_counter()
-            ev = evaluate(env, agent, eval_episodes, eval_seed, goal_index=gi)
-            clock["eval"] += time.perf_counter() - t0
-            now = time.perf_counter()
-            dt = now - t_epoch
-            row = dict(epoch=epoch, env_steps=t_env, steps_per_s=(t_env - steps_epoch0) / dt,
-                       updates_per_s=(n_upd - upd_epoch0) / max(clock["update"] - upd_time0, 1e-9),
-                       wall_s=now - t_start, **ev)
-            history.append(row)
-            log(f"epoch {epoch:3d} | env steps {t_env:7d} | {row['steps_per_s']:6.0f} steps/s | "
-                f"{row['updates_per_s']:5.0f} updates/s | eval object distance {ev['object_distance']:.4f} "
-                f"| hand {ev['hand_distance']:.4f} | success {ev['success']:.2f} | {row['wall_s']:.0f} s")
-            t_epoch, steps_epoch0, upd_epoch0, upd_time0 = time.perf_counter(), t_env, n_upd, clock["update"]
-    wall = time.perf_counter() - t_start
-    clock["other"] = wall - sum(clock.values())  # buffer writes, episode bookkeeping
-    # Rendering share of the env step: time 50 frames (0 if step already ran render-free)
-    t0 = time.perf_counter()
-    for _ in range(50):
-        env.render()
-    render_s = (time.perf_counter() - t0) / 50 if step_fn == env.step else 0.0
-    final = {**history[-1], "env": env_name, "oracle_goal": goal, "updates": n_upd, "wall_s": wall,
-             "time_split": {k: v / wall for k, v in clock.items()},
-             "ms_per_env_step": 1e3 * clock["env"] / t_env, "ms_render_per_step": 1e3 * render_s,
-             "ms_per_update": 1e3 * clock["update"] / max(n_upd, 1)}
-    env.close()
-    return dict(history=history, final=final, agent=agent)
-
-
-def reference_returns(env_name, n_goals=20, gamma=0.99, eval_seed=10_000):
-    """Does solving the object task pay under the Oracle's reward -||ag - g||? On the evaluation
-    goals, the discounted return and final distances of two fixed policies: 'scripted'
-    (envs.scripted_action: push the puck or place the cube, then take the hand to its goal) and
-    'hand_only' (straight to the hand goal, object ignored, what a stuck Oracle does).
-    Pusher and pickplace only (their goal is [hand, object] with equal halves)."""
-    import envs
-    if env_name not in ("pusher", "pickplace"):
-        raise ValueError(f"reference_returns: pusher or pickplace, got {env_name!r}")
-    env = envs.make(env_name)
-    k, step = env.goal_dim // 2, env.scene["hand_step"]  # hand = goal[:k] = state[:k]
-    policies = {"scripted": lambda o: envs.scripted_action(env, o),
-                "hand_only": lambda o: np.append(np.clip((o["desired_goal"][:k] - o["state"][:k]) / step, -1, 1),
-                                                 np.zeros(env.action_dim - k))}
-    out = {}
-    for name, policy in policies.items():
-        ret, obj, hand = [], [], []
-        for i in range(n_goals):
-            obs, _ = env.reset(seed=eval_seed + i)
-            total = 0.0
-            for t in range(env.max_episode_steps):
-                obs, r, _, _, info = env.step(policy(obs))
-                total += gamma ** t * r
-            ret.append(total), obj.append(info["object_distance"]), hand.append(info["hand_distance"])
-        out[name] = dict(discounted_return=float(np.mean(ret)), object_distance=float(np.mean(obj)),
-                         hand_distance=float(np.mean(hand)))
-    env.close()
-    return out
-
-
-def bench_updates(cfg=None, obs_dim=7, goal_dim=6, action_dim=4, n=300):
-    """Gradient steps per second at the given sizes on random data (one thread)."""
-    cfg = cfg or TD3Config()
-    torch.set_num_threads(1)
-    rng = np.random.default_rng(0)
-    agent = TD3(obs_dim, goal_dim, action_dim, cfg)
-    B = cfg.batch_size
-    batch = dict(obs=rng.standard_normal((B, obs_dim), dtype=np.float32),
-                 action=rng.uniform(-1, 1, (B, action_dim)).astype(np.float32),
-                 reward=-rng.random(B, dtype=np.float32), next_obs=rng.standard_normal((B, obs_dim), dtype=np.float32),
-                 goal=rng.standard_normal((B, goal_dim), dtype=np.float32), done=np.zeros(B, np.float32))
-    for _ in range(20):
-        agent.update(batch)
-    t0 = time.perf_counter()
-    for _ in range(n):
-        agent.update(batch)
-    return n / (time.perf_counter() - t0)
-
-
-def config_from_args(argv=None):
-    """CLI built from TD3Config (every field is a --flag with its help) plus the Oracle's options."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--oracle", metavar="ENV", help="run the state-based Oracle on ENV (reacher/pusher/pickplace)")
-    p.add_argument("--steps", type=int, default=20_000, help="env steps of training")
-    p.add_argument("--epoch-steps", type=int, default=1000, help="env steps per epoch (one evaluation each)")
-    p.add_argument("--eval-episodes", type=int, default=20, help="fixed evaluation goals per evaluation")
-    p.add_argument("--oracle-goal", choices=ORACLE_GOALS, default="object",
-                   help="the Oracle's goal: the object part of the env goal, or the whole state [hand, object]")
-    p.add_argument("--explore-starts", type=float, default=0.5,
-                   help="share of training episodes starting from env.reset(explore=True) (evaluation: nominal)")
-    p.add_argument("--bench", action="store_true", help="print gradient updates/s at the configured sizes")
-    p.add_argument("--returns", metavar="ENV", help="discounted return of a scripted and a hand-only policy "
-                                                    "under the Oracle's reward (pusher/pickplace)")
-    for f in dataclasses.fields(TD3Config):
-        kw = dict(default=f.default, help=f.metadata["help"])
-        if isinstance(f.default, bool):
-            kw["type"] = lambda s: s.lower() in ("1", "true", "yes")
-        elif isinstance(f.default, tuple):
-            kw.update(type=type(f.default[0]), nargs=len(f.default) if f.name == "fractions" else "+")
-        else:
-            kw["type"] = float if f.default is None else type(f.default)  # q_max: None = no cap
-        p.add_argument("--" + f.name.replace("_", "-"), **kw)
-    args = p.parse_args(argv)
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TD3Config)}
-    return args, TD3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
-
-
-def main(argv=None):
-    args, cfg = config_from_args(argv)
-    torch.set_num_threads(1)
-    if args.returns:
-        for name, r in reference_returns(args.returns, gamma=cfg.gamma).items():
-            print(f"{args.returns} | {name:9s} | discounted return {r['discounted_return']:7.2f} (gamma {cfg.gamma}) | "
-                  f"final object distance {r['object_distance']:.4f} | hand {r['hand_distance']:.4f}")
-        return
-    if args.bench or not args.oracle:
-        ups = bench_updates(cfg)
-        print(f"TD3 updates/s (1 thread, hidden {cfg.hidden}, batch {cfg.batch_size}): {ups:.0f}")
-        if not args.oracle:
-            return
-    out = train_oracle(args.oracle, args.steps, cfg, epoch_steps=args.epoch_steps, eval_episodes=args.eval_episodes,
-                       goal=args.oracle_goal, explore_starts=args.explore_starts)
-    fin = out["final"]
-    split = ", ".join(f"{k} {100 * v:.0f}%" for k, v in fin["time_split"].items())
-    print(f"time: {split} of the wall time | env step {fin['ms_per_env_step']:.2f} ms (rendering "
-          f"~{fin['ms_render_per_step']:.2f} ms of it) | update {fin['ms_per_update']:.2f} ms")
-    print(f"final | {args.oracle} | goal {args.oracle_goal} | env steps {fin['env_steps']} | "
-          f"eval object distance {fin['object_distance']:.4f} | hand {fin['hand_distance']:.4f} | "
-          f"success {fin['success']:.2f} | wall {fin['wall_s']:.0f} s")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,12 +1,12 @@
 """Visual goal-conditioned MuJoCo environments for PI-RIG: reacher, pusher, pickplace.
 
-Implements the three tasks of the paper's Section 5 (Visual Reacher, Visual Pusher, Visual
-Pick-and-Place) as raw-MuJoCo scenes (inline MJCF) rendered off-screen to 84x84 uint8 images,
-with a Gymnasium-style goal-env API, exact ground-truth validity of a state (the judge for the
-paper's claim that imagined goals are physically valid, Sec. 4.5), a world->pixel camera matrix
-(used by the p3-VAE's fixed physics layer, Eq. (5)) and random-exploration data collection.
-
-Every scene constant is typed once, in `SCENE`; physics.py reads them from there.
+The paper's three tasks (Visual Reacher, Visual Pusher, Visual Pick-and-Place) as MuJoCo scenes
+written as MJCF strings, each with one fixed camera rendered off-screen by `mujoco.Renderer` to
+84x84 uint8 images, behind a Gymnasium-style goal-env API (`make`, reset, step, compute_reward).
+Also: the exact validity of a state (`violations`, `is_valid`: the judge of whether imagined goals
+are physically valid), the world->pixel camera matrix (`camera_matrix`, for the p3-VAE's fixed
+physics layer), scripted state-based controllers and random-exploration data (`collect`). Every
+scene constant is typed once, in `SCENE`; physics.py reads them from there.
 
 Control (all envs): at each control step (dt = 0.04 s) the servo targets are set from the CURRENT
 state, target = clip(position + a * step, box) (reacher: joint angles; pusher: hand xy; pickplace:
@@ -17,17 +17,26 @@ slide joints, frictionless hand contact); the cube is dynamic (gravity, friction
 released). Grasping is plain MuJoCo contact with friction (elliptic cone), no welds.
 
 References (numbers only, no code):
+- The paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
+  Self-Supervised RL" (its three visual tasks).
 - multiworld (Nair, Pong et al.), Sawyer tasks `sawyer_push_nips.py`, `sawyer_pick_and_place.py`:
   metre coordinates with the table around y = 0.6, 0.02 m hand step, fixed nominal resets.
 - Gymnasium `Reacher-v5` (reacher.xml): a 2-link planar arm of ~0.1 m links, 50-step episodes.
 - MuJoCo documentation: position actuators, `gravcomp`, `mujoco.Renderer`.
 """
+import argparse
+import math
 import os
+import sys
+import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Mesa's software rasteriser (llvmpipe): draw 84x84 frames in the calling thread; its worker
 # threads only add synchronisation at this size and compete with the other processes.
 os.environ.setdefault("LP_NUM_THREADS", "0")
+
+import mujoco  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)
+import numpy as np  # noqa: E402
 
 ENVS = ("reacher", "pusher", "pickplace")
 
@@ -36,13 +45,9 @@ ENVS = ("reacher", "pusher", "pickplace")
 # is the full configuration and set_state(state) is exact.
 SCENE = {
     "reacher": dict(
-        dt=0.04,  # control step: 10 sim steps of 0.004 s
-        max_episode_steps=50,  # as Gymnasium Reacher-v5
-        state_names=("q1", "q2", "tip_x", "tip_y"),
-        goal_names=("tip_x", "tip_y"),
-        goal_index=(2, 3),
-        object_index=(0, 1),  # the object part of the goal vector (here the fingertip itself)
-        action_dim=2,
+        dt=0.04, sim_timestep=0.004, max_episode_steps=50,  # 10 sim steps a control step; 50 as Reacher-v5
+        state_names=("q1", "q2", "tip_x", "tip_y"), goal_names=("tip_x", "tip_y"), goal_index=(2, 3),
+        action_dim=2, object_index=(0, 1),  # the object part of the goal vector (here the fingertip itself)
         # Gymnasium Reacher-v5 uses links of 0.1 m and 0.11 m (to the fingertip); we take 0.12 / 0.10
         # so the elbow is visibly off-centre and the reachable annulus has a hole (r >= 0.07 m).
         link_lengths=(0.12, 0.10),
@@ -50,127 +55,85 @@ SCENE = {
         # (paper Sec. 4.5: "joint limits, kinematic chains").
         joint_range=((-2.4, 2.4), (-2.5, 2.5)),
         max_joint_step=0.15,  # rad per control step at |a| = 1 (joint target = clip(q + a * step))
-        base_xy=(0.0, 0.0),
+        base_xy=(0.0, 0.0), arm_z=0.02,  # arm_z: height of the arm plane above the floor
+        fingertip_radius=0.015, link_radius=0.012,
         fingertip_tol=0.005,  # |tip - FK(q)| allowed by validity
         joint_tol=0.002,  # rad a simulated joint may pass its (soft) limit and still count as valid
-        fingertip_radius=0.015,
-        link_radius=0.012,
-        arm_z=0.02,  # height of the arm plane above the floor
-        sim_timestep=0.004,
         # Servos (all envs): position actuators, kp = m w^2, kv = 2 m w (critically damped, m the
         # effective inertia), target fixed over the control step; w * dt = 8 (6 for 150 rad/s).
-        servo_omega=200.0,
-        success_threshold=0.02,
+        servo_omega=200.0, success_threshold=0.02,
     ),
     "pusher": dict(
-        dt=0.04,  # 10 sim steps of 0.004 s
-        max_episode_steps=50,
+        dt=0.04, sim_timestep=0.004, max_episode_steps=50,
         state_names=("hand_x", "hand_y", "puck_x", "puck_y"),
-        goal_names=("hand_x", "hand_y", "puck_x", "puck_y"),
-        goal_index=(0, 1, 2, 3),
-        object_index=(2, 3),  # the puck part of the goal vector
-        action_dim=2,
+        goal_names=("hand_x", "hand_y", "puck_x", "puck_y"), goal_index=(0, 1, 2, 3),
+        action_dim=2, object_index=(2, 3),  # the puck part of the goal vector
         hand_step=0.02,  # multiworld SawyerPushAndReachXYEnv action_scale = 0.02 m
         # Hand target = clip(hand + hand_step * a, hand_low, hand_high): the puck-goal box grown by
         # hand_radius + puck_radius, so the hand can get behind a puck anywhere in it.
-        hand_low=(-0.25, 0.45),
-        hand_high=(0.25, 0.75),
+        hand_low=(-0.25, 0.45), hand_high=(0.25, 0.75),
         # Inner faces of the low walls around the table: the puck CENTRE stays in
         # [table_low + puck_radius, table_high - puck_radius].
-        table_low=(-0.3, 0.4),
-        table_high=(0.3, 0.8),
-        # Puck goals span 0.4 x 0.2 m (issue 2): multiworld sawyer_push_nips puck box.
-        puck_goal_low=(-0.2, 0.5),
-        puck_goal_high=(0.2, 0.7),
+        table_low=(-0.3, 0.4), table_high=(0.3, 0.8),
+        # Puck goals span 0.4 x 0.2 m: multiworld sawyer_push_nips puck box.
+        puck_goal_low=(-0.2, 0.5), puck_goal_high=(0.2, 0.7),
         hand_radius=0.02,  # multiworld: end effector 0.015 m
         puck_radius=0.03,  # multiworld: 0.04 m; smaller here so pushes around it fit the table
-        table_z=0.0,
         # Coulomb coefficient of the puck's sliding friction on the table; it is applied as a
         # frictionloss mu * m * g on the puck's x/y slide joints, plus a viscous damping
         # (puck_damping, N s/m) that makes the puck quasi-static: it stops within one control step.
-        puck_friction=0.5,
-        puck_mass=0.05,
-        puck_damping=10.0,
+        puck_friction=0.5, puck_mass=0.05, puck_damping=10.0,
         gravity=9.81,  # (m/s^2) only enters through the frictionloss mu * m * g
         puck_height=0.03,  # the puck is a cylinder; hand and puck touch at z = puck_height / 2
-        wall_height=0.03,
-        hand_mass=0.1,
-        servo_omega=150.0,  # hand servo natural frequency (rad/s), critically damped
-        servo_force=20.0,  # hand actuator force limit (N)
-        sim_timestep=0.004,
+        table_z=0.0, wall_height=0.03, hand_mass=0.1,
+        servo_omega=150.0, servo_force=20.0,  # hand servo natural frequency (rad/s), force limit (N)
         contact_tol=0.002,  # soft-contact penetration allowed by validity (m)
         box_tol=0.001,  # servo overshoot past the hand box allowed by validity (m)
         success_threshold=0.05,
     ),
     "pickplace": dict(
-        dt=0.04,  # 10 sim steps of 0.004 s
-        max_episode_steps=50,
+        dt=0.04, sim_timestep=0.004, max_episode_steps=50,
         state_names=("hand_x", "hand_y", "hand_z", "grip", "cube_x", "cube_y", "cube_z"),
         goal_names=("hand_x", "hand_y", "hand_z", "cube_x", "cube_y", "cube_z"),
-        goal_index=(0, 1, 2, 4, 5, 6),
-        object_index=(3, 4, 5),  # the cube part of the goal vector
-        action_dim=4,
+        goal_index=(0, 1, 2, 4, 5, 6), action_dim=4, object_index=(3, 4, 5),  # the cube part of the goal
         hand_step=0.02,  # as the pusher (multiworld's SawyerXYZEnv default: 0.01 m)
         # The hand reference point is the centre of the finger pads. Box: multiworld SawyerXYZEnv
         # hand box (-0.2, 0.55, 0.05)..(0.2, 0.75, 0.3), narrowed in x to fit one oblique view and
         # lowered so the pads can reach a cube lying on the table (pad bottom 5 mm above it).
-        hand_low=(-0.15, 0.5, 0.03),
-        hand_high=(0.15, 0.7, 0.25),
+        hand_low=(-0.15, 0.5, 0.03), hand_high=(0.15, 0.7, 0.25),
         # Inner faces of low walls around the table (a cube squeezed out of a closing grasp can
         # shoot off): the cube centre stays in [table_low + cube_half, table_high - cube_half].
-        table_low=(-0.25, 0.4),
-        table_high=(0.25, 0.8),
-        wall_height=0.04,  # the walls one sees; they collide up to enclosure_height
-        # A cube dropped from the hand box while the hand moves flies over a 4 cm wall and then
-        # falls forever (the floor is only a backdrop); one such episode put a cube 12 m away and
-        # wrecked an Oracle's critic. So the walls collide up to a lid at enclosure_height, drawn
-        # in geom group 3, which mujoco.Renderer does not show: the images are unchanged.
-        enclosure_height=0.4,
-        table_z=0.0,
+        table_low=(-0.25, 0.4), table_high=(0.25, 0.8),
+        # The walls one sees are wall_height high. A cube dropped from the hand box while the hand
+        # moves can fly over them and then fall forever (the floor is only a backdrop), so the walls
+        # collide up to a lid at enclosure_height, in geom group 3, which mujoco.Renderer does not draw.
+        wall_height=0.04, enclosure_height=0.4, table_z=0.0,
         cube_half=0.02,  # multiworld pick-and-place: the object rests at z = 0.02
         cube_mass=0.064,  # 0.04 m cube of density 1000 kg/m^3
         cube_friction=1.0,  # sliding friction coefficient of cube-table and cube-pad contacts
         # Opening = distance between the finger inner faces (the fingers move symmetrically).
         # a[3] changes the opening target: target = clip(grip + grip_step * a[3], grip_range), so a
         # closed grasp squeezes only while a[3] < 0 (force = servo stiffness * gap, <= grip_force).
-        grip_range=(0.0, 0.08),
-        grip_step=0.02,
+        grip_range=(0.0, 0.08), grip_step=0.02,
         grip_force=10.0,  # finger actuator force limit (N)
         pad_half=(0.006, 0.015, 0.025),  # finger pad box half sizes (x: thickness, y, z)
         palm_half=(0.058, 0.018, 0.01),  # palm box, directly above the pads
-        hand_shadow_radius=0.025,  # the optional disc below the hand (make("pickplace", hand_shadow=True))
-        hand_shadow_lift=0.0006,  # ... its centre above the table (a disc 1 mm thick)
         # Cube centre z - hand z when grasped: the cube is held 1 cm below the pad centre, so its
         # top stays 1.5 cm below the palm and a cube on the table is grasped at hand_low z.
         grasp_offset=-0.01,
         # A cube above its resting height is valid only if held: |cube - hand - (0, 0, grasp_offset)|
         # within hold_tol per axis and |grip - 2 cube_half| <= grip_hold_tol.
-        hold_tol=(0.005, 0.015, 0.015),
-        grip_hold_tol=0.005,
+        hold_tol=(0.005, 0.015, 0.015), grip_hold_tol=0.005,
         rest_tol=0.004,  # cube z <= table_z + cube_half + rest_tol counts as resting on the table
         contact_tol=0.002,  # soft-contact penetration allowed by validity (m)
         box_tol=0.001,  # overshoot past the hand box / grip range allowed by validity (m)
-        cube_goal_low=(-0.12, 0.52, 0.02),
-        cube_goal_high=(0.12, 0.68, 0.2),
+        cube_goal_low=(-0.12, 0.52, 0.02), cube_goal_high=(0.12, 0.68, 0.2),
         cube_air_z=(0.05, 0.2),  # z range of the cube in in-air goals
         air_goal_fraction=0.5,  # share of goals with the cube held in the air (multiworld: 0.75)
         gravity=9.81,  # magnitude, along -z
-        hand_mass=0.1,
-        servo_omega=150.0,
-        servo_force=20.0,
-        sim_timestep=0.004,
-        success_threshold=0.05,
+        hand_mass=0.1, servo_omega=150.0, servo_force=20.0, success_threshold=0.05,
     ),
 }
-
-import argparse  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)
-import inspect  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
 
 IMAGE_SIZE = 84
 VALID_TOL = 1e-6  # every violation <= this counts as valid (float32 rounding of the state)
@@ -181,8 +144,9 @@ def cube_rest_z(scene):
     held (pick-and-place validity, goals, exploration starts and the physics model all use this)."""
     return scene["table_z"] + scene["cube_half"] + scene["rest_tol"]
 
-# Visual settings shared by the three scenes: software GL is ~30x faster without shadows and
-# multisampling (DESIGN.md); the off-screen buffer is exactly the 84x84 we render.
+
+# Visual settings shared by the three scenes: no shadows and no multisampling (software GL draws
+# many times faster without them); the off-screen buffer is exactly the 84x84 we render.
 _VISUAL = """
   <visual>
     <quality shadowsize="0" offsamples="0"/>
@@ -193,7 +157,6 @@ _VISUAL = """
 # Saturated colours, one per moving part, against a plain light table.
 _RED, _BLUE, _GREEN, _YELLOW = "0.9 0.1 0.1 1", "0.1 0.25 0.95 1", "0.1 0.8 0.15 1", "0.95 0.8 0.05 1"
 _TABLE, _FLOOR, _WALL = "0.75 0.75 0.72 1", "0.45 0.45 0.48 1", "0.35 0.35 0.38 1"
-_SHADOW = "0.3 0.3 0.3 1"  # pickplace's optional hand shadow
 
 
 def _f(v):
@@ -210,9 +173,17 @@ def _look_at(pos, target):
     return _f(np.concatenate([right, up]))
 
 
-# ----------------------------------------------------------------------------------------------
-# MJCF scenes. Every number comes from SCENE.
-# ----------------------------------------------------------------------------------------------
+def _walls(s, name, half_z, attrs):
+    """MJCF geoms of the four 1 cm thick walls around [table_low, table_high], each half_z high."""
+    (x0, y0), (x1, y1), t = s["table_low"], s["table_high"], 0.01
+    cx, cy, hx, hy = (x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) / 2, (y1 - y0) / 2
+    boxes = [((x0 - t, cy, half_z), (t, hy + 2 * t, half_z)), ((x1 + t, cy, half_z), (t, hy + 2 * t, half_z)),
+             ((cx, y0 - t, half_z), (hx, t, half_z)), ((cx, y1 + t, half_z), (hx, t, half_z))]
+    return "\n".join(f'    <geom name="{name}{i}" type="box" pos="{_f(p)}" size="{_f(sz)}" {attrs}/>'
+                     for i, (p, sz) in enumerate(boxes))
+
+
+# MJCF scenes (every number comes from SCENE) -------------------------------------------------------
 def _reacher_xml(s):
     (l1, l2), ((lo1, hi1), (lo2, hi2)), (bx, by) = s["link_lengths"], s["joint_range"], s["base_xy"]
     z, r = s["arm_z"], s["link_radius"]
@@ -250,21 +221,18 @@ def _reacher_xml(s):
 def _pusher_xml(s):
     (tx0, ty0), (tx1, ty1) = s["table_low"], s["table_high"]
     cx, cy = (tx0 + tx1) / 2, (ty0 + ty1) / 2
-    hx, hy, wh, t = (tx1 - tx0) / 2, (ty1 - ty0) / 2, s["wall_height"] / 2, 0.01
+    hx, hy = (tx1 - tx0) / 2, (ty1 - ty0) / 2
     zc = s["puck_height"] / 2  # hand and puck collision spheres are centred at this height
-    rh, rp, m, g = s["hand_radius"], s["puck_radius"], s["puck_mass"], s["gravity"]
-    walls = "\n".join(
-        f'    <geom name="wall{i}" type="box" pos="{_f(p)}" size="{_f(sz)}" contype="2" rgba="{_WALL}"/>'
-        for i, (p, sz) in enumerate([
-            ((tx0 - t, cy, wh), (t, hy + 2 * t, wh)), ((tx1 + t, cy, wh), (t, hy + 2 * t, wh)),
-            ((cx, ty0 - t, wh), (hx, t, wh)), ((cx, ty1 + t, wh), (hx, t, wh))]))
+    rh, rp, m = s["hand_radius"], s["puck_radius"], s["puck_mass"]
+    drag = f'damping="{s["puck_damping"]}" frictionloss="{s["puck_friction"] * m * s["gravity"]}"'
+    walls = _walls(s, "wall", s["wall_height"] / 2, f'contype="2" rgba="{_WALL}"')
     # Contacts: puck (contype 1, conaffinity 3) touches the hand (1) and the walls (2); the hand
     # never touches the walls. condim 1 = frictionless hand-puck contact (the puck is pushed
     # along the line of centres); sliding friction on the table is the joints' frictionloss.
     return f"""
 <mujoco model="pusher">
   <!-- Euler: the servo damping is explicit, so the contact solver and the integrator agree (with
-       implicitfast's implicit servo damping a grasped cube slipped ~1 mm per step) -->
+       implicitfast's implicit servo damping a grasped cube slips ~1 mm per step) -->
   <option timestep="{s['sim_timestep']}" integrator="Euler"/>{_VISUAL}
   <default><geom contype="0" conaffinity="0" condim="1" solref="{2 * s['sim_timestep']} 1"/></default>
   <worldbody>
@@ -280,8 +248,8 @@ def _pusher_xml(s):
       <geom type="cylinder" pos="0 0 {2 * zc}" size="{rh} {2 * zc}" mass="0" rgba="{_BLUE}"/>
     </body>
     <body name="puck">
-      <joint name="puck_x" type="slide" axis="1 0 0" damping="{s['puck_damping']}" frictionloss="{s['puck_friction'] * m * g}"/>
-      <joint name="puck_y" type="slide" axis="0 1 0" damping="{s['puck_damping']}" frictionloss="{s['puck_friction'] * m * g}"/>
+      <joint name="puck_x" type="slide" axis="1 0 0" {drag}/>
+      <joint name="puck_y" type="slide" axis="0 1 0" {drag}/>
       <geom name="puck" type="sphere" pos="0 0 {zc}" size="{rp}" mass="{m}" contype="1" conaffinity="3" group="3"/>
       <geom type="cylinder" pos="0 0 {zc}" size="{rp} {zc}" mass="0" rgba="{_RED}"/>
     </body>
@@ -293,32 +261,23 @@ def _pusher_xml(s):
 </mujoco>"""
 
 
-def _pickplace_xml(s, hand_shadow=False):
+def _pickplace_xml(s):
     (tx0, ty0), (tx1, ty1) = s["table_low"], s["table_high"]
     cx, cy = (tx0 + tx1) / 2, (ty0 + ty1) / 2
-    px, py, pz = s["pad_half"]
-    mx, my, mz = s["palm_half"]
+    (px, py, pz), (mx, my, mz) = s["pad_half"], s["palm_half"]
     h, mu, gmax = s["cube_half"], s["cube_friction"], s["grip_range"][1]
     fr, ff = s["servo_force"], s["grip_force"]
-    hx, hy, wh, t = (tx1 - tx0) / 2, (ty1 - ty0) / 2, s["wall_height"] / 2, 0.01
+    hx, hy, eh, t = (tx1 - tx0) / 2, (ty1 - ty0) / 2, s["enclosure_height"] / 2, 0.01
     cam_pos, cam_target = (0.0, cy - 0.66, 0.54), (0.0, cy + 0.02, 0.14)
     # Contacts: pads and palm (contype 1) touch the cube (conaffinity 3); table and walls
     # (contype 2) touch only the cube (the hand box keeps the pads 5 mm above the table).
     friction = f'condim="3" friction="{mu} 0.005 0.0001"'
     contact = f'contype="1" conaffinity="1" {friction}'
-
-    def wall_boxes(half_z):  # (centre, half size) of the four walls, half_z high each
-        return [((tx0 - t, cy, half_z), (t, hy + 2 * t, half_z)), ((tx1 + t, cy, half_z), (t, hy + 2 * t, half_z)),
-                ((cx, ty0 - t, half_z), (hx, t, half_z)), ((cx, ty1 + t, half_z), (hx, t, half_z))]
-    eh = s["enclosure_height"] / 2
-    walls = "\n".join(  # drawn, no contacts
-        [f'    <geom name="wall{i}" type="box" pos="{_f(p)}" size="{_f(sz)}" rgba="{_WALL}"/>'
-         for i, (p, sz) in enumerate(wall_boxes(wh))]
-        # collide with the cube, not drawn (group 3)
-        + [f'    <geom name="enclosure{i}" type="box" pos="{_f(p)}" size="{_f(sz)}" contype="2" {friction} group="3"/>'
-           for i, (p, sz) in enumerate(wall_boxes(eh))]
-        + [f'    <geom name="lid" type="box" pos="{cx} {cy} {2 * eh + t}" size="{hx + 2 * t} {hy + 2 * t} {t}" '
-           f'contype="2" {friction} group="3"/>'])
+    walls = "\n".join([
+        _walls(s, "wall", s["wall_height"] / 2, f'rgba="{_WALL}"'),  # drawn, no contacts
+        _walls(s, "enclosure", eh, f'contype="2" {friction} group="3"'),  # collide with the cube, not drawn
+        f'    <geom name="lid" type="box" pos="{cx} {cy} {2 * eh + t}" size="{hx + 2 * t} {hy + 2 * t} {t}" '
+        f'contype="2" {friction} group="3"/>'])
     return f"""
 <mujoco model="pickplace">
   <!-- Euler (see pusher); elliptic friction cone and impratio 10 as MuJoCo advises for grasping -->
@@ -348,7 +307,7 @@ def _pickplace_xml(s, hand_shadow=False):
         <geom name="pad_r" type="box" pos="{px} 0 0" size="{px} {py} {pz}" mass="0.02" {contact} rgba="{_YELLOW}"/>
       </body>
     </body>
-{_hand_shadow_xml(s) if hand_shadow else ""}    <body name="cube">
+    <body name="cube">
       <joint name="cube_x" type="slide" axis="1 0 0"/>
       <joint name="cube_y" type="slide" axis="0 1 0"/>
       <joint name="cube_z" type="slide" axis="0 0 1"/>
@@ -367,104 +326,22 @@ def _pickplace_xml(s, hand_shadow=False):
 </mujoco>"""
 
 
-def _hand_shadow_xml(s):
-    """A flat dark disc on the table straight below the hand (a mocap body, no contacts, no mass):
-    the cue for the hand's height that the frames lose with shadows off (a true shadow map makes
-    a frame ~3x slower to draw). Where the disc lies relative to the hand in the image fixes the
-    hand along the view ray, which one frame otherwise resolves only from the hand's size."""
-    return (f'    <body name="hand_shadow" mocap="true" pos="0 0.6 {s["table_z"] + s["hand_shadow_lift"]}">\n'
-            f'      <geom type="cylinder" size="{s["hand_shadow_radius"]} 0.0005" rgba="{_SHADOW}"/>\n'
-            f'    </body>\n')
-
-
-# ----------------------------------------------------------------------------------------------
-# Base class
-# ----------------------------------------------------------------------------------------------
-class FrameRenderer:
-    """84x84 RGB frames of one model's fixed camera, drawn as `mujoco.Renderer` draws them.
-
-    The calls of `mujoco.Renderer.update_scene` + `render()` (mjv_updateScene, mjr_render into the
-    off-screen buffer, mjr_readPixels, rows flipped), so the frames are bit-identical (test_pirig
-    checks it), minus two costs of ~27 us a frame together (5% of a step + render, issue 2's
-    bench): `Renderer.render()` makes its GL context current on every frame (~17 us through
-    PyOpenGL's EGL), and handles depth and segmentation modes an RGB frame does not need. Here
-    the context is made current only when the calling thread's current EGL context is another
-    one (another renderer drew in between, or another thread), which asking EGL costs ~1 us;
-    off EGL (osmesa, glfw) it is made current on every frame.
-    """
-
-    def __init__(self, model, camera_id, size=IMAGE_SIZE):
-        self.model = model
-        self._gl = mujoco.GLContext(size, size)
-        self._EGL = _egl_api(self._gl)
-        self._make_current()
-        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
-        self._scene = mujoco.MjvScene(model, maxgeom=1000)
-        self._option, self._camera = mujoco.MjvOption(), mujoco.MjvCamera()
-        self._camera.type, self._camera.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, camera_id
-        self._rect = mujoco.MjrRect(0, 0, size, size)
-        self._pixels = np.empty((size, size, 3), np.uint8)
-
-    def _make_current(self):
-        self._gl.make_current()
-        self._egl = _egl_current_address(self._EGL)  # None off EGL: every frame makes it current
-
-    def render(self, data):
-        if self._context is None:
-            raise RuntimeError("render() after close()")
-        if self._egl is None or _egl_current_address(self._EGL) != self._egl:
-            self._make_current()
-        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera,
-                               mujoco.mjtCatBit.mjCAT_ALL, self._scene)
-        mujoco.mjr_render(self._rect, self._scene, self._context)
-        mujoco.mjr_readPixels(self._pixels, None, self._rect, self._context)
-        return self._pixels[::-1].copy()  # OpenGL's rows run bottom-up
-
-    def close(self):
-        if self._context is not None:
-            with self._gl.as_current():  # the GL objects are freed in their own context
-                self._context.free()
-            self._gl.free()
-            self._context = self._gl = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:  # at interpreter exit the GL display may already be gone
-            pass
-
-
-def _egl_api(gl):
-    """PyOpenGL's EGL module when `gl` is an EGL context (MUJOCO_GL=egl), else None."""
-    if type(gl).__module__ != "mujoco.egl":
-        return None
-    from OpenGL import EGL  # PyOpenGL, a dependency of mujoco; its EGL backend imports it too
-    return EGL
-
-
-def _egl_current_address(EGL):
-    """Address of the calling thread's current EGL context, or None (no EGL or none current)."""
-    return None if EGL is None else getattr(EGL.eglGetCurrentContext(), "address", None) or None
-
-
+# Base class ---------------------------------------------------------------------------------------
 class GoalEnv:
-    """Gymnasium-style goal env on one MuJoCo scene, rendered off-screen to 84x84 uint8.
+    """Gymnasium-style goal env on one MuJoCo scene, rendered off-screen to 84x84 uint8 by one
+    mujoco.Renderer of the fixed camera "cam" (created on the first frame, freed by close()).
 
-    Subclasses define the scene (`_xml`), the state <-> qpos maps (`_read_state`, `_write_qpos`),
-    the action -> actuator-target map (`_targets`), validity, goals and key points.
+    Subclasses define the scene (`_xml`), the servo box (`_servo_limits`), validity, goals and key
+    points, and where qpos is not simply the state, the state <-> qpos maps (`_coords`,
+    `_write_qpos`, `_read_state`, `_read_velocity`).
     """
 
     name = None
-    image_size = IMAGE_SIZE
 
     def __init__(self):
         self.scene = s = SCENE[self.name]
-        self.action_dim = s["action_dim"]
-        self.state_dim = len(s["state_names"])
-        self.goal_dim = len(s["goal_index"])
-        self.dt = s["dt"]
-        self.max_episode_steps = s["max_episode_steps"]
+        self.action_dim, self.dt, self.max_episode_steps = s["action_dim"], s["dt"], s["max_episode_steps"]
+        self.state_dim, self.goal_dim = len(s["state_names"]), len(s["goal_index"])
         self._goal_index = np.array(s["goal_index"])
         self.object_index = np.array(s["object_index"])  # goal[object_index]: the object distance's part
         # the rest of the goal is the hand; the reacher's goal is its fingertip, both at once
@@ -479,8 +356,7 @@ class GoalEnv:
         self._camera = self.model.camera("cam").id
         self._renderer = None
         self.rng = np.random.default_rng()
-        self._goal = None
-        self._t = 0
+        self._goal, self._t = None, 0
         self.set_state(self.nominal_state())
         self._tune_servos()
 
@@ -506,30 +382,27 @@ class GoalEnv:
             else:
                 mass = 1.0 / (G[i] @ np.linalg.solve(M, G[i]))
             kp, kv = mass * w * w, 2.0 * mass * w
-            m.actuator_gainprm[i, 0] = kp
-            m.actuator_biasprm[i, :3] = (0.0, -kp, -kv)
+            m.actuator_gainprm[i, 0], m.actuator_biasprm[i, :3] = kp, (0.0, -kp, -kv)
         self.set_state(self.get_state())
 
     # -- rendering -----------------------------------------------------------------------------
-    def _get_renderer(self):
-        if self._renderer is None:
-            try:
-                self._renderer = FrameRenderer(self.model, self._camera)
-            except Exception as e:  # no usable OpenGL: say how to get one
-                raise RuntimeError(
-                    f"cannot create an off-screen OpenGL context for mujoco's renderer "
-                    f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {e}. Use MUJOCO_GL=egl (Debian "
-                    f"packages libegl1 and libgl1-mesa-dri) or MUJOCO_GL=osmesa (package "
-                    f"libosmesa6); set it before importing mujoco.") from e
-        return self._renderer
-
     def render(self, state=None):
         """(84, 84, 3) uint8 image of the running episode, or of `state` (episode untouched)."""
         d = self.data
         if state is not None:
             d = self._scratch
-            self._write(d, self._check_state(state))
-        return self._get_renderer().render(d)
+            self._write(d, self._vector(state, self.state_dim, "state"))
+        if self._renderer is None:
+            try:
+                self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+            except Exception as e:  # no usable OpenGL: say how to get one
+                raise RuntimeError(
+                    f"cannot create an off-screen OpenGL context for mujoco's renderer (MUJOCO_GL="
+                    f"{os.environ.get('MUJOCO_GL')!r}): {e}. Use MUJOCO_GL=egl (Debian packages libegl1 "
+                    f"and libgl1-mesa-dri) or MUJOCO_GL=osmesa (package libosmesa6); set it before "
+                    f"importing mujoco.") from e
+        self._renderer.update_scene(d, camera=self._camera)
+        return self._renderer.render()
 
     def render_goal(self, goal):
         """Image of the scene set to `goal` (via goal_to_state); the running episode is unchanged."""
@@ -552,25 +425,45 @@ class GoalEnv:
         return K @ np.hstack([R.T, -(R.T @ c)[:, None]])  # (3, 3) @ (3, 4)
 
     # -- state ---------------------------------------------------------------------------------
-    def _check_state(self, state):
-        state = np.asarray(state, dtype=np.float64)
-        if state.shape != (self.state_dim,):
-            raise ValueError(f"{self.name}: state must have shape ({self.state_dim},), got {state.shape}")
-        return state
+    # The first action_dim state entries are the servo-driven coordinates (reacher: the joint
+    # angles; pusher: hand xy; pickplace: hand xyz and the opening). By default qpos is the state
+    # (pusher) or its first entries (reacher: the angles; the tip follows from them).
+    def _coords(self, q):
+        """qpos (or qvel) as state entries, float64 (the reacher's: its first two, the angles)."""
+        return q
 
-    def _place_decor(self, d):
-        """Move drawn-only bodies that follow the state (none here; see PickPlace)."""
+    def _write_qpos(self, d, state):
+        d.qpos[:] = state[:self.model.nq]
+
+    def _read_state(self, d):
+        return self._coords(d.qpos).astype(np.float32)
+
+    def _read_velocity(self, d):
+        return self._coords(d.qvel).astype(np.float32)
+
+    def _actuated(self, d):
+        return self._coords(d.qpos)[:self.action_dim]
+
+    def _hold(self, d):
+        """Servo targets that keep the configuration where it is."""
+        d.ctrl[:] = self._actuated(d)
+
+    def _vector(self, x, n, what, dtype=np.float64):
+        """x as an (n,) array of dtype; a ValueError naming `what` for any other shape."""
+        x = np.asarray(x, dtype=dtype)
+        if x.shape != (n,):
+            raise ValueError(f"{self.name}: {what} must have shape ({n},), got {x.shape}")
+        return x
 
     def _write(self, d, state):
         """Set MjData d to `state` at rest, with servo targets holding it, and run mj_forward."""
         mujoco.mj_resetData(self.model, d)  # also clears the solver warm start: same state, same future
         self._write_qpos(d, state)
         self._hold(d)
-        self._place_decor(d)
         mujoco.mj_forward(self.model, d)
 
     def set_state(self, state):
-        self._write(self.data, self._check_state(state))
+        self._write(self.data, self._vector(state, self.state_dim, "state"))
 
     def get_state(self):
         return self._read_state(self.data)
@@ -590,33 +483,25 @@ class GoalEnv:
         self.set_state(_exploration_start(self, self.rng) if explore else self._initial_state(self.rng))
         if goal is None:
             goal = self.sample_goal(self.rng)
-        goal = np.asarray(goal, dtype=np.float32)
-        if goal.shape != (self.goal_dim,):
-            raise ValueError(f"{self.name}: goal must have shape ({self.goal_dim},), got {goal.shape}")
-        self._goal = goal.copy()
+        self._goal = self._vector(goal, self.goal_dim, "goal", np.float32).copy()
         self._t = 0
         obs = self._observe(render)
         return obs, self._info(obs)
 
     def _check_action(self, action):
         a = np.asarray(action, dtype=np.float64)
-        # math.isfinite over the few Python floats: ~5x faster than np.isfinite(a).all() here
+        # math.isfinite over the few Python floats: cheaper than np.isfinite(a).all() at this size
         if a.shape != (self.action_dim,) or not all(map(math.isfinite, a.tolist())):
             raise ValueError(f"{self.name}: action must be a finite array of shape ({self.action_dim},) "
                              f"in [-1, 1]; got shape {a.shape} with values {np.asarray(action).ravel()[:8]}")
         return np.minimum(np.maximum(a, -1.0), 1.0)  # out-of-range actions are clipped
 
-    def _targets(self, d, a):
-        """Servo targets: actuated coordinates + a * step, clipped to their box (position control)."""
-        lo, hi, step = self._servo_box
-        return np.minimum(np.maximum(self._actuated(d) + a * step, lo), hi)
-
     def _advance(self, a):
-        """One control step: servo targets from the current state and a, then frame_skip sim steps."""
-        d = self.data
-        d.ctrl[:] = self._targets(d, a)
+        """One control step: servo targets = actuated coordinates + a * step, clipped to their box
+        (position control from the current state), then frame_skip sim steps."""
+        d, (lo, hi, step) = self.data, self._servo_box
+        d.ctrl[:] = np.minimum(np.maximum(self._actuated(d) + a * step, lo), hi)
         mujoco.mj_step(self.model, d, nstep=self.frame_skip)
-        self._place_decor(d)
         mujoco.mj_kinematics(self.model, d)  # mj_step leaves poses one sub-step stale; images need the new ones
 
     def step(self, action, render=True):
@@ -653,7 +538,7 @@ class GoalEnv:
             return -_norm(d)
         return -np.linalg.norm(d, axis=-1)
 
-    # -- validity ------------------------------------------------------------------------------
+    # -- validity, goals, key points -----------------------------------------------------------
     def violations(self, state):
         """{name: magnitude >= 0 (m or rad)}; floats for a (S,) state, (N,) arrays for (N, S)."""
         s = np.asarray(state, dtype=np.float64)
@@ -669,16 +554,21 @@ class GoalEnv:
 
     def goal_to_state(self, goal):
         """A full state whose goal part is `goal` (valid for a valid goal)."""
-        goal = np.asarray(goal, dtype=np.float64)
-        if goal.shape != (self.goal_dim,):
-            raise ValueError(f"{self.name}: goal must have shape ({self.goal_dim},), got {goal.shape}")
-        return self._goal_to_state(goal).astype(np.float32)
+        return self._goal_to_state(self._vector(goal, self.goal_dim, "goal")).astype(np.float32)
+
+    def _goal_to_state(self, goal):
+        return goal.copy()  # the goal is the whole state (pusher)
 
     def sample_goal(self, rng):
         return self.goal_of(self.sample_goal_state(rng))
 
     def goal_of(self, state):
         return np.asarray(state, dtype=np.float32)[..., self._goal_index]
+
+    def keypoints(self, state):
+        """{part: world xyz} of the rendered parts: (3,) each for a (S,) state, (N, 3) for (N, S)."""
+        kp = self._keypoints(np.atleast_2d(np.asarray(state, dtype=np.float64)))
+        return {k: v[0] for k, v in kp.items()} if np.ndim(state) == 1 else kp
 
 
 def _norm(v):
@@ -697,14 +587,10 @@ def _box_overlap(c1, h1, c2, h2):
     return np.maximum(0.0, np.min(np.asarray(h1) + np.asarray(h2) - np.abs(c1 - c2), axis=-1))
 
 
-# ----------------------------------------------------------------------------------------------
-# Reacher: 2-link planar arm with joint limits; goal = fingertip xy.
-# ----------------------------------------------------------------------------------------------
+# Reacher: 2-link planar arm with joint limits; goal = fingertip xy. -------------------------------
 class Reacher(GoalEnv):
     name = "reacher"
-
-    def _xml(self, s):
-        return _reacher_xml(s)
+    _xml = staticmethod(_reacher_xml)
 
     def fk(self, q):
         """Forward kinematics: q (N, 2) -> elbow (N, 2), tip (N, 2) world xy."""
@@ -736,18 +622,11 @@ class Reacher(GoalEnv):
     def _initial_state(self, rng):
         return self._state_from_q(rng.uniform(-0.1, 0.1, 2))[0]  # Gymnasium Reacher: q ~ U(-0.1, 0.1)
 
-    def _write_qpos(self, d, state):
-        d.qpos[:2] = state[:2]  # the tip follows from q
+    def _servo_limits(self):
+        return (*np.array(self.scene["joint_range"]).T, self.scene["max_joint_step"])
 
     def _hold(self, d):
         d.ctrl[:] = np.clip(d.qpos[:2], *np.array(self.scene["joint_range"]).T)
-
-    def _servo_limits(self):
-        lo, hi = np.array(self.scene["joint_range"]).T
-        return lo, hi, self.scene["max_joint_step"]
-
-    def _actuated(self, d):
-        return d.qpos[:2]
 
     def _read_state(self, d):
         return np.concatenate([d.qpos[:2], d.site_xpos[0, :2]]).astype(np.float32)  # site 0 = "tip"
@@ -769,8 +648,7 @@ class Reacher(GoalEnv):
         }
 
     def sample_state(self, rng):
-        lo, hi = np.array(self.scene["joint_range"]).T
-        return self._state_from_q(rng.uniform(lo, hi))[0]
+        return self._state_from_q(rng.uniform(*np.array(self.scene["joint_range"]).T))[0]
 
     def sample_goal_state(self, rng):
         """Tip uniform over the joint-limited reachable set (rejection from the disc of radius L1 + L2)."""
@@ -788,23 +666,17 @@ class Reacher(GoalEnv):
         cost = sum(self._violations(states.astype(np.float64)).values())
         return states[int(np.argmin(cost))]
 
-    def keypoints(self, state):
-        s = np.atleast_2d(np.asarray(state, dtype=np.float64))
+    def _keypoints(self, s):
         elbow, tip = self.fk(s[:, :2])
-        z = np.full((len(s), 1), self.scene["arm_z"])
+        z = np.full((len(s), 1), self.scene["arm_z"])  # the arm plane, as rendered
         base = np.broadcast_to(np.asarray(self.scene["base_xy"], float), elbow.shape)
-        kp = {"base": np.hstack([base, z]), "elbow": np.hstack([elbow, z]), "tip": np.hstack([tip, z])}  # as rendered
-        return {k: v[0] for k, v in kp.items()} if np.ndim(state) == 1 else kp
+        return {"base": np.hstack([base, z]), "elbow": np.hstack([elbow, z]), "tip": np.hstack([tip, z])}
 
 
-# ----------------------------------------------------------------------------------------------
-# Pusher: position-controlled hand pushes a quasi-static puck; goal = hand xy + puck xy.
-# ----------------------------------------------------------------------------------------------
+# Pusher: position-controlled hand pushes a quasi-static puck; goal = hand xy + puck xy. -----------
 class Pusher(GoalEnv):
     name = "pusher"
-
-    def _xml(self, s):
-        return _pusher_xml(s)
+    _xml = staticmethod(_pusher_xml)
 
     def nominal_state(self):
         return np.array([0.0, 0.55, 0.0, 0.65], dtype=np.float32)  # multiworld sawyer_push_nips fixed_reset
@@ -812,24 +684,8 @@ class Pusher(GoalEnv):
     def _initial_state(self, rng):
         return (self.nominal_state() + rng.uniform(-0.01, 0.01, 4)).astype(np.float32)
 
-    def _write_qpos(self, d, state):
-        d.qpos[:4] = state
-
-    def _hold(self, d):
-        d.ctrl[:] = d.qpos[:2]
-
     def _servo_limits(self):
-        s = self.scene
-        return np.array(s["hand_low"]), np.array(s["hand_high"]), s["hand_step"]
-
-    def _actuated(self, d):
-        return d.qpos[:2]
-
-    def _read_state(self, d):
-        return d.qpos[:4].astype(np.float32)
-
-    def _read_velocity(self, d):
-        return d.qvel[:4].astype(np.float32)
+        return np.array(self.scene["hand_low"]), np.array(self.scene["hand_high"]), self.scene["hand_step"]
 
     def _puck_box(self):
         s, r = self.scene, self.scene["puck_radius"]
@@ -861,34 +717,15 @@ class Pusher(GoalEnv):
     def sample_goal_state(self, rng):
         return self._sample(rng, self.scene["puck_goal_low"], self.scene["puck_goal_high"], 0.01)
 
-    def _goal_to_state(self, goal):
-        return goal.copy()
-
-    def keypoints(self, state):
-        s = np.atleast_2d(np.asarray(state, dtype=np.float64))
+    def _keypoints(self, s):
         z = np.full((len(s), 1), self.scene["puck_height"] / 2)
-        kp = {"hand": np.hstack([s[:, :2], z]), "puck": np.hstack([s[:, 2:4], z])}
-        return {k: v[0] for k, v in kp.items()} if np.ndim(state) == 1 else kp
+        return {"hand": np.hstack([s[:, :2], z]), "puck": np.hstack([s[:, 2:4], z])}
 
 
-# ----------------------------------------------------------------------------------------------
-# PickPlace: hand xyz + two-finger gripper and one cube; goal = hand xyz + cube xyz.
-# ----------------------------------------------------------------------------------------------
+# PickPlace: hand xyz + two-finger gripper and one cube; goal = hand xyz + cube xyz. ---------------
 class PickPlace(GoalEnv):
-    """hand_shadow=True adds a dark disc on the table below the hand (an opt-in depth cue for the
-    p3-VAE readout, issue 3; every published pick-and-place result uses the default scene)."""
     name = "pickplace"
-
-    def __init__(self, hand_shadow=False):
-        self.hand_shadow = bool(hand_shadow)
-        super().__init__()
-
-    def _xml(self, s):
-        return _pickplace_xml(s, self.hand_shadow)
-
-    def _place_decor(self, d):
-        if self.hand_shadow:
-            d.mocap_pos[0, :2] = d.qpos[:2]
+    _xml = staticmethod(_pickplace_xml)
 
     def nominal_state(self):
         # multiworld SawyerPickAndPlaceEnv: hand reset (0, 0.6, 0.2), object at (0, 0.6, 0.02)
@@ -899,31 +736,18 @@ class PickPlace(GoalEnv):
         noise = np.concatenate([rng.uniform(-0.01, 0.01, 3), [0.0], rng.uniform(-0.02, 0.02, 2), [0.0]])
         return (self.nominal_state() + noise).astype(np.float32)
 
-    def _write_qpos(self, d, state):
-        d.qpos[:3] = state[:3]
-        d.qpos[3:5] = -state[3] / 2, state[3] / 2  # symmetric fingers: inner faces at -+grip/2
-        d.qpos[5:8] = state[4:7]
-
-    def _hold(self, d):
-        d.ctrl[:3] = d.qpos[:3]
-        d.ctrl[3] = d.qpos[4] - d.qpos[3]
-
     def _servo_limits(self):
         s = self.scene
         return (np.append(s["hand_low"], s["grip_range"][0]), np.append(s["hand_high"], s["grip_range"][1]),
                 np.array([s["hand_step"]] * 3 + [s["grip_step"]]))
 
-    def _actuated(self, d):
-        q = d.qpos
-        return np.array([q[0], q[1], q[2], q[4] - q[3]])  # hand xyz, opening
+    # qpos = hand xyz, finger_l, finger_r, cube xyz; the fingers move symmetrically, so the
+    # opening is finger_r - finger_l and the inner faces sit at -+grip/2.
+    def _coords(self, q):
+        return np.array([q[0], q[1], q[2], q[4] - q[3], q[5], q[6], q[7]])
 
-    def _read_state(self, d):
-        q = d.qpos
-        return np.array([q[0], q[1], q[2], q[4] - q[3], q[5], q[6], q[7]], dtype=np.float32)
-
-    def _read_velocity(self, d):
-        v = d.qvel
-        return np.array([v[0], v[1], v[2], v[4] - v[3], v[5], v[6], v[7]], dtype=np.float32)
+    def _write_qpos(self, d, state):
+        d.qpos[:] = np.concatenate([state[:3], [-state[3] / 2, state[3] / 2], state[4:]])
 
     def _parts(self, s):
         """Centres (N, 3) and half sizes of the pads and the palm for states s (N, 7)."""
@@ -990,33 +814,22 @@ class PickPlace(GoalEnv):
         grip = 2 * s["cube_half"] if lifted else s["grip_range"][1]
         return np.concatenate([goal[:3], [grip], goal[3:]])
 
-    def keypoints(self, state):
-        s = np.atleast_2d(np.asarray(state, dtype=np.float64))
+    def _keypoints(self, s):
         parts = self._parts(s)
-        kp = {"hand": s[:, :3], "cube": s[:, 4:7], "pad_l": parts["pad_l"][0], "pad_r": parts["pad_r"][0]}
-        if self.hand_shadow:  # the disc's centre, on the table below the hand
-            kp["hand_shadow"] = np.hstack([s[:, :2], np.full((len(s), 1), self.scene["table_z"]
-                                                             + self.scene["hand_shadow_lift"])])
-        return {k: v[0] for k, v in kp.items()} if np.ndim(state) == 1 else kp
+        return {"hand": s[:, :3], "cube": s[:, 4:7], "pad_l": parts["pad_l"][0], "pad_r": parts["pad_r"][0]}
 
 
 _CLASSES = {"reacher": Reacher, "pusher": Pusher, "pickplace": PickPlace}
 
 
-def make(name, **options):
-    """A new environment by name (one of ENVS); options: pickplace's hand_shadow=True."""
+def make(name):
+    """A new environment by name (one of ENVS)."""
     if name not in _CLASSES:
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(ENVS)}")
-    valid = tuple(inspect.signature(_CLASSES[name]).parameters)  # the env class's own options
-    bad = sorted(set(options) - set(valid))
-    if bad:
-        raise ValueError(f"{name}: unknown option(s) {', '.join(bad)}; valid: {', '.join(valid) or 'none'}")
-    return _CLASSES[name](**options)
+    return _CLASSES[name]()
 
 
-# ----------------------------------------------------------------------------------------------
-# Scripted state-based controllers (they show each task is solvable; collect uses them noisily)
-# ----------------------------------------------------------------------------------------------
+# Scripted state-based controllers (they show each task is solvable; collect uses them noisily) ----
 def _toward(target, now, step):
     """Action in [-1, 1] that moves `now` to `target` (position servo: next = now + a * step)."""
     return np.clip((np.asarray(target) - now) / step, -1.0, 1.0)
@@ -1119,21 +932,7 @@ def scripted_action(env, obs):
     return _SCRIPTED[env.name](env, obs["state"], obs["desired_goal"])
 
 
-def run_scripted(env, n_goals=20, seed=0):
-    """Success rate and final object distances of the scripted controller over n_goals episodes."""
-    final = []
-    for k in range(n_goals):
-        obs, info = env.reset(seed=seed + k)
-        for _ in range(env.max_episode_steps):
-            obs, _, _, _, info = env.step(scripted_action(env, obs))
-        final.append(info["object_distance"])
-    final = np.array(final)
-    return float(np.mean(final < env.scene["success_threshold"])), final
-
-
-# ----------------------------------------------------------------------------------------------
-# Random-exploration data (consecutive transitions) for the VAEs and the physics losses
-# ----------------------------------------------------------------------------------------------
+# Random-exploration data (consecutive transitions) for the VAEs and the physics losses ------------
 def _exploration_start(env, rng):
     """A random valid configuration; half of the time with the hand placed next to the object so
     that random actions produce contact (pushes, grasps)."""
@@ -1215,92 +1014,23 @@ def collect(env, n, rng, reset_every=100, log=print):
             last_log = time.time()
             log(f"collect {env.name}: {i + 1}/{n} transitions, {(i + 1) / (last_log - t0):.0f}/s")
     if log is not None:
-        log(f"collect {env.name}: {n} transitions in {time.time() - t0:.1f} s; " +
-            ", ".join(f"{k} {v:.3f}" for k, v in transition_stats(env, data).items()))
+        log(f"collect {env.name}: {n} transitions in {time.time() - t0:.1f} s")
     return data
 
 
-def transition_stats(env, data):
-    """Shares of transitions with object motion / contact events (checks that exploration makes
-    the physics happen), and the share of valid states."""
-    s, s2 = data["state"], data["next_state"]
-    stats = {"valid_state": float(np.mean(env.is_valid(s)))}
-    if env.name == "reacher":
-        lo, hi = np.array(env.scene["joint_range"]).T
-        stats["at_joint_limit"] = float(np.mean(np.any((s2[:, :2] <= lo + 1e-3) | (s2[:, :2] >= hi - 1e-3), -1)))
-    elif env.name == "pusher":
-        stats["puck_moved_1mm"] = float(np.mean(np.linalg.norm(s2[:, 2:4] - s[:, 2:4], axis=-1) > 1e-3))
-    else:
-        moved = np.linalg.norm(s2[:, 4:7] - s[:, 4:7], axis=-1) > 1e-3
-        air = s2[:, 6] > cube_rest_z(env.scene)
-        stats["cube_moved_1mm"] = float(np.mean(moved))
-        stats["cube_in_air"] = float(np.mean(air))
-        stats["cube_falling"] = float(np.mean(s2[:, 6] - s[:, 6] < -0.005))
-        stats["cube_lifted"] = float(np.mean(s2[:, 6] - s[:, 6] > 0.005))
-    return stats
-
-
-# ----------------------------------------------------------------------------------------------
-# CLI: --bench, --show
-# ----------------------------------------------------------------------------------------------
-def bench(names=ENVS, n=1000, blocks=10, log=print):
-    """Per env: step+render rate, step rate without rendering, bare Renderer.render() rate, and
-    the rate of the simulation steps + render alone (what step+render could reach with no Python
-    bookkeeping; its ratio to the bare rate is the ceiling of the step+render ratio).
-
-    The four are measured in interleaved blocks and the median block rate is reported, so a
-    change of machine load during the run does not bias the ratio. Rates are wall-clock; the
-    ratio is also given in CPU time of this process (rendering runs in the calling thread with
-    LP_NUM_THREADS=0), which other processes on a shared machine disturb less.
-    """
-    rows = {}
-    for name in names:
+# CLI: --bench, --show -----------------------------------------------------------------------------
+def bench(n=1000):
+    """Per env: control steps per second with 84x84 rendering (n random actions after a reset)."""
+    for name in ENVS:
         env = make(name)
         actions = np.random.default_rng(0).uniform(-1, 1, (n, env.action_dim))
-        env.reset(seed=0)
-        renderer = mujoco.Renderer(env.model, IMAGE_SIZE, IMAGE_SIZE)  # the bare reference
-        m = n // blocks
-
-        def step_render(i0):
-            for i in range(i0, i0 + m):
-                if env.step(actions[i])[3]:
-                    env.reset()
-
-        def step_only(i0):
-            for i in range(i0, i0 + m):
-                env._advance(env._check_action(actions[i]))
-                env._observe(render=False)
-
-        def bare(i0):
-            renderer.update_scene(env.data, camera=env._camera)
-            for _ in range(m):
-                renderer.render()
-
-        def physics_render(i0):  # the floor of step+render: no action checks, state, reward or info
-            for i in range(i0, i0 + m):
-                env._advance(np.clip(actions[i], -1, 1))
-                env.render()
-
-        rates = {f: [] for f in (step_render, step_only, bare, physics_render)}
-        cpu = {f: [] for f in rates}
-        step_render(0)  # warm up
-        for b in range(blocks):
-            for f in rates:
-                if f in (step_only, physics_render):
-                    env.reset(seed=b)
-                t0, c0 = time.perf_counter(), time.process_time()
-                f(b * m)
-                rates[f].append(m / (time.perf_counter() - t0))
-                cpu[f].append(m / max(time.process_time() - c0, 1e-9))
-        with_render, no_render, bare_rate, floor = (float(np.median(r)) for r in rates.values())
-        cpu_ratio = np.median(cpu[step_render]) / np.median(cpu[bare])
-        rows[name] = (with_render, no_render, bare_rate, cpu_ratio)
-        log(f"{name:9s}  step+render {with_render:7.0f}/s  step only {no_render:7.0f}/s  "
-            f"bare render {bare_rate:7.0f}/s  ratio {with_render / bare_rate:.2f} (CPU time: {cpu_ratio:.2f}; "
-            f"physics + render alone: {floor / bare_rate:.2f})")
-        renderer.close()
+        env.reset(seed=0)  # creates the renderer outside the timing
+        t0 = time.perf_counter()
+        for a in actions:
+            if env.step(a)[3]:
+                env.reset()
+        print(f"{name}: {n / (time.perf_counter() - t0):.0f} steps/s with 84x84 rendering")
         env.close()
-    return rows
 
 
 def show(out="envs_show.png", n=6, seed=0):
@@ -1314,113 +1044,32 @@ def show(out="envs_show.png", n=6, seed=0):
         env = make(name)
         env.reset(seed=seed)
         for j in range(n):
-            state = env.sample_state(rng)
-            axes[2 * k, j].imshow(env.render(state))
+            axes[2 * k, j].imshow(env.render(env.sample_state(rng)))
             axes[2 * k, j].set_title(f"{name} frame", fontsize=7)
-            goal = env.sample_goal(rng)
-            axes[2 * k + 1, j].imshow(env.render_goal(goal))
+            axes[2 * k + 1, j].imshow(env.render_goal(env.sample_goal(rng)))
             axes[2 * k + 1, j].set_title(f"{name} goal", fontsize=7)
         env.close()
     for ax in axes.ravel():
-        ax.set_xticks([])
-        ax.set_yticks([])
+        ax.set(xticks=[], yticks=[])
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     print(f"wrote {out}")
 
 
-def camera_centre(P):
-    """World position of the camera of a (3, 4) camera matrix P: the point with P [c, 1] = 0."""
-    return -np.linalg.solve(P[:, :3], P[:, 3])
-
-
-def view_ray_pixels(deltas=(0.005, 0.01, 0.02), n=200, seed=0, log=print):
-    """What the one 84x84 view shows of a pick-and-place move (issue 3's readout target).
-
-    For n random valid states, count the pixels that change when the hand (with a held cube)
-    moves by delta along the camera's view ray through it, and across it (horizontally); and
-    when a resting cube slides by delta away from the camera or sideways. Along the ray only the
-    hand's apparent size and shading change, so that is where a readout can be blind. Returns
-    {(part, delta): (median pixels changed along, across, share of states with none along)}."""
-    env = make("pickplace")
-    centre = camera_centre(env.camera_matrix())
-    rng = np.random.default_rng(seed)
-    states = [env.sample_state(rng) for _ in range(n)]
-    images = [env.render(s) for s in states]  # each state's own frame, rendered once
-    unit = lambda v: v / _norm(v)  # noqa: E731
-    rows = {}
-    for part in ("hand", "cube"):
-        for delta in deltas:
-            counts = []
-            for s, image in zip(states, images):
-                held = s[6] > cube_rest_z(env.scene)
-                if part == "cube" and held:
-                    continue  # a held cube moves with the hand
-                p = s[0:3] if part == "hand" else s[4:7]
-                ray = unit(p - centre)
-                if part == "cube":  # resting: z is fixed, so along = away from the camera on the table
-                    ray = unit(ray * [1.0, 1.0, 0.0])
-                moves = (delta * ray, delta * unit(np.cross(ray, [0.0, 0.0, 1.0])))
-                changed = []
-                for v in moves:
-                    t = s.copy()
-                    if part == "hand":
-                        t[0:3] += v
-                    if part == "cube" or held:  # a held cube moves with the hand
-                        t[4:7] += v
-                    changed.append(int((np.abs(env.render(t).astype(int) - image).max(2) > 0).sum()))
-                counts.append(changed)
-            c = np.array(counts)
-            rows[part, delta] = (float(np.median(c[:, 0])), float(np.median(c[:, 1])), float(np.mean(c[:, 0] == 0)))
-            log(f"pickplace {part} moved {100 * delta:.1f} cm ({len(c)} states): pixels changed, median: along the "
-                f"view ray {rows[part, delta][0]:.0f}, across {rows[part, delta][1]:.0f}; states with none "
-                f"changed along {rows[part, delta][2]:.2f}")
-    env.close()
-    return rows
-
-
-def cube_visible_share(env, states):
-    """(N,) share of the cube's pixels that the hand and fingers leave visible in each pick-and-place
-    state's frame: cube pixels in a segmentation render of the state / with the hand moved far out
-    of view (issue 3: where the hand hides the cube, one view cannot place it)."""
-    m, d = env.model, env._scratch
-    renderer = mujoco.Renderer(m, IMAGE_SIZE, IMAGE_SIZE)
-    renderer.enable_segmentation_rendering()
-    cube = m.geom("cube").id
-
-    def cube_pixels():
-        renderer.update_scene(d, camera=env._camera)
-        seg = renderer.render()  # (H, W, 2): object id, object type
-        return int(((seg[..., 0] == cube) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)).sum())
-
-    share = []
-    for state in states:
-        env._write(d, env._check_state(state))
-        seen = cube_pixels()
-        d.qpos[:3] = 10.0  # the hand's slide joints: far out of the frame
-        mujoco.mj_kinematics(m, d)
-        share.append(seen / max(cube_pixels(), 1))
-    renderer.close()
-    return np.array(share)
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bench", action="store_true", help="steps/s with and without rendering, bare render rate")
+    p.add_argument("--bench", action="store_true", help="steps/s with 84x84 rendering, per env")
     p.add_argument("--show", action="store_true", help="write a PNG grid of random frames and goal images")
-    p.add_argument("--ray", action="store_true", help="pixels a pick-and-place move changes along / across the view ray")
     p.add_argument("--out", default="envs_show.png", help="PNG file for --show")
-    p.add_argument("--steps", type=int, default=1000, help="steps per measurement for --bench")
+    p.add_argument("--steps", type=int, default=1000, help="steps per env for --bench")
     args = p.parse_args(argv)
-    if not (args.bench or args.show or args.ray):
+    if not (args.bench or args.show):
         p.print_help()
         return 1
     if args.show:
         show(args.out)
     if args.bench:
         bench(n=args.steps)
-    if args.ray:
-        view_ray_pixels()
     return 0
 
 

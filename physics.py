@@ -10,6 +10,8 @@ Every scene constant (dt, action scales, radii, table height, link lengths, limi
 from `envs.SCENE`; none is retyped here.
 
 References
+- The paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
+  Self-Supervised RL" (the sections, equations and Algorithm 1 cited in this module).
 - Runge-Kutta classical 4th-order scheme: E. Hairer, S. Norsett, G. Wanner, "Solving Ordinary
   Differential Equations I", Springer 1993, Section II.1 (Table 1.2).
 - Quasi-static pushing (friction dominates, the slider moves only while pushed): M. Mason,
@@ -18,15 +20,15 @@ References
   "Physics-integrated variational autoencoders for robust and interpretable generative
   modeling", NeurIPS 2021; p^3-VAE: G. Thoreau et al. 2022 (the paper's [thoreau2022physics]).
 
-Smoothing: contact and limit switches use sigmoids / softplus with a stated sharpness so that
-every right-hand side is C^1 (DESIGN.md, "Contact terms are smoothed so the right-hand side
-is C^1").
+Smoothing: contact and limit switches use sigmoids / softplus with a stated sharpness, so that
+every right-hand side is C^1 and the losses have gradients through contact onsets and limits.
 
 Paper -> code
   F of Eq. (5), RK4 rollout of y' = f(y, a)         rk4_step, rk4, TaskModel.step / .rollout
   physics layer of Eq. (5): key points              TaskModel.forward_kinematics
   P(z_g) of Eq. (11), Sec. 4.4 step 2               TaskModel.violations, TaskModel.validity
-  R(z_g | s_t) of Eq. (11), Sec. 4.4 step 3         TaskModel.reachability (greedy controller)
+  R(z_g | s_t) of Eq. (11), Sec. 4.4 step 3         TaskModel.reachability (rollout under the
+                                                    greedy TaskModel.controller)
   Alg. 1 line 7, physics loss                        constraint_loss, ode_consistency_loss
   Sec. 4.3 "Conservation Laws" (energy/smoothness)   energy_loss (TaskModel.energy_terms)
   Sec. 4.5 task models                               ReacherModel, PusherModel, PickPlaceModel
@@ -41,7 +43,7 @@ def rk4_step(f, y, u, h):
     """One classical RK4 step of y' = f(y, u) with u held constant over the step.
 
     k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3),
-    y_next = y + h/6 (k1 + 2 k2 + 2 k3 + k4)   (Hairer et al., Table II.1.2; DESIGN.md).
+    y_next = y + h/6 (k1 + 2 k2 + 2 k3 + k4)   (Hairer et al., Table II.1.2).
     y: (B, D), u: (B, A) (anything f accepts), h: step in seconds.
     """
     k1 = f(y, u)
@@ -81,7 +83,7 @@ HINGE_EPS = 1e-3  # m (or rad): width of the C^1 hinge used by the violations
 # tolerance, minus HINGE_EPS / 2). Joint angles: 200/m times the reach in m/rad (shoulder L1 + L2,
 # elbow L2), so a joint-limit excess weighs like the fingertip displacement it causes.
 W_LENGTH = 200.0
-# The servos settle within a control step up to a small residual (measured: <= 2% extra travel),
+# The servos settle within a control step up to a small residual (<= 2% extra travel in the env),
 # so the energy/smoothness bounds allow 5% more than the nominal step.
 SERVO_SLACK = 1.05
 
@@ -175,10 +177,14 @@ class TaskModel:
         return rk4(self.dynamics, y, u.clamp(-1.0, 1.0), self.dt / self.substeps, self.substeps)
 
     def rollout(self, y, u, k):
-        """F of Eq. (5): the state after k control steps; u (B, A) held or (k, B, A) one per step."""
+        """F of Eq. (5): the state after k control steps from y (k = 0: to_ode(y)).
+
+        u is a control held over all steps (B, A), one control per step (k, B, A), or a
+        closed-loop policy: a callable u(y) -> (B, A) applied to the state at each step.
+        """
         y = self.to_ode(y)
         for i in range(k):
-            y = self.step(y, u[i] if u.dim() == 3 else u)
+            y = self.step(y, u(y) if callable(u) else u[i] if u.dim() == 3 else u)
         return y
 
     # -- geometry and validity -----------------------------------------------------------------
@@ -217,8 +223,7 @@ class TaskModel:
         with torch.no_grad():
             y_goal, y = self.to_ode(y_goal), self.to_ode(y_now.reshape(-1, y_now.shape[-1]))
             y = y.expand(y_goal.shape[0], -1) if y.shape[0] == 1 else y
-            for _ in range(horizon):
-                y = self.step(y, self.controller(y, y_goal))
+            y = self.rollout(y, lambda y: self.controller(y, y_goal), horizon)
             d = safe_norm(y[:, self.goal_index] - y_goal[:, self.goal_index])
             return torch.exp(-(d / self.sigma_reach) ** 2)
 
@@ -317,7 +322,7 @@ class ReacherModel(TaskModel):
 
 
 # ------------------------------------------------------------------ pusher
-K_PUSH = 2000.0  # 1/m: hand-puck contact gate (~1 mm); tuned on envs.collect pushes (1000: 6x, 2000: 13x)
+K_PUSH = 2000.0  # 1/m: hand-puck contact gate (~1 mm), tuned on envs.collect pushes
 K_PEN = 400.0  # 1/s: rate at which a contact penetration is resolved by moving the pushed body
 
 
@@ -423,7 +428,7 @@ K_TABLE = 1.0e4  # 1/s^2: table contact stiffness per unit mass (rest sag g / K_
 D_TABLE = 200.0  # 1/s: table contact damping per unit mass (critical: 2 sqrt(K_TABLE))
 K_HOLD = 100.0  # 1/s: a held cube's internal velocity relaxes to the hand's at this rate
 FRICTION_EPS = 0.05  # m/s: Coulomb friction is smoothed below this sliding speed (at N = m g)
-# Squeeze gate sigmoid(K_SQUEEZE (-a[3] - A_SQUEEZE)): measured in the env, a held cube stays put
+# Squeeze gate sigmoid(K_SQUEEZE (-a[3] - A_SQUEEZE)): in the env, a held cube stays put
 # for a[3] <= -0.1 and slides out for a[3] >= -0.05 (squeeze force ~ servo stiffness * a[3]).
 K_SQUEEZE, A_SQUEEZE = 60.0, 0.075
 GRASP_OVERLAP = 0.005  # m: a pad face must overlap the cube face by this much (in y and z) to hold it
@@ -547,12 +552,6 @@ class PickPlaceModel(TaskModel):
         p = self.parts(y)
         return torch.stack([y[:, :3], y[:, 4:7], p["pad_l"][0], p["pad_r"][0]], 1)  # (B, 4, 3)
 
-    def hand_shadow_point(self, y):
-        """(B, 3) centre of the disc that make("pickplace", hand_shadow=True) draws below the hand
-        (env.keypoints()["hand_shadow"]): the hand's (x, y) on the table."""
-        z = torch.full_like(y[:, :1], self.scene["table_z"] + self.scene["hand_shadow_lift"])
-        return torch.cat([y[:, :2], z], -1)
-
     def violations(self, y):
         """Smooth env.violations (same names and tolerances): the terms of P in Eq. (11)."""
         s, tol = self.scene, self.scene["contact_tol"]
@@ -635,7 +634,7 @@ PHYSICS = {"reacher": ReacherModel(), "pusher": PusherModel(), "pickplace": Pick
 
 # ------------------------------------------------------------------ loss terms (Alg. 1, line 7)
 def ode_consistency_loss(model, y_t, u_t, y_next, scale=None):
-    """ODE consistency of Alg. 1, line 7 (DESIGN.md): mean_B ||y_{t+1} - RK4(y_t, a_t)||^2 over
+    """ODE consistency of Alg. 1, line 7: mean_B ||y_{t+1} - RK4(y_t, a_t)||^2 over
     the state components, on REAL consecutive frames (x_t, a_t, x_{t+1}). y_t, y_next are (B,
     state_dim) or (B, ode_dim); `scale` (state_dim,) divides each component (e.g. the data std)
     so that metres and radians weigh alike; without it the units are m^2 / rad^2."""

@@ -1,8 +1,13 @@
 """PI-RIG and its four baselines end to end: the pipeline of the paper's Fig. 1.
 
-Stages (Fig. 1): (1) random interaction data (envs.collect) -> (2) the method's VAE (vae.py) ->
-(3) TD3 + HER in the method's goal space with the method's goal sampler (agent.py) -> (4)
-evaluation on fixed goal images every epoch. Methods (`METHODS`):
+Paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
+Self-Supervised RL" (PI-RIG), Secs. 4.4 and 5.
+
+Stages (Fig. 1): (1) exploration data (envs.collect) -> (2) the method's VAE (vae.py) -> (3) TD3
++ HER in the method's goal space with the method's goal sampler (agent.py) -> (4) evaluation on
+fixed goal images every epoch. What differs between the methods lives in one goal-space class
+each (`GOAL_SPACES`): what the agent observes, how a goal is proposed, how HER's "env" relabel
+goals are drawn, and the reward.
 
   pirig    p3-VAE (Eqs. 5-10) + the physics-informed sampler of Eq. (11), Sec. 4.4's four steps:
            N candidates z ~ p(z); P = validity of f_I^theta(z_I) under the task physics;
@@ -12,19 +17,17 @@ evaluation on fixed goal images every epoch. Methods (`METHODS`):
   skewfit  beta-VAE retrained online on replay frames drawn proportional to p^(x)^alpha, alpha = -1;
            exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
-  oracle   true states, and the object part of the true goal (upper bound of the paper's Table 1).
+  oracle   true states, and the object part of the true goal (Config.oracle_goal).
 
-Rewards: latent methods -||z - z_g||_2 (RIG), Oracle -||object - object_g||_2 (Config.oracle_goal;
-"state" gives DESIGN.md's -||s - s_g||_2, which stays in the hand-only optimum: README).
-Training episodes start from env.reset(explore=True) with probability Config.explore_starts.
-Evaluation metrics (shared DESIGN.md): at the last step of each episode on fixed goals, object
+Rewards: latent methods -||z - z_g||_2 (RIG); Oracle -||object - object_g||_2 ("state" gives
+-||s - s_g||_2 over the whole goal). Metrics at the last step of each evaluation episode: object
 distance, hand distance, VAE distance ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the
-flattened [0, 1] image (multiworld's definition) and success. Beyond the paper, the goal validity rate: the share of a
-method's imagined goals (decoded images) whose state, read by an independent state regressor
-trained on real frames, the environment's exact `is_valid` accepts.
+flattened [0, 1] image (multiworld's definition) and success. Beyond the paper, the goal validity
+rate: the share of a method's imagined goals (decoded images) whose state, read by an independent
+state regressor trained on real frames, the environment's exact `is_valid` accepts.
 
 References: Nair et al. 2018 (RIG), Pong et al. 2020 (Skew-Fit), Nair et al. 2020 (CC-RIG),
-Thoreau et al. 2022 (p3-VAE); the paper, /work/shared/paper/pirig.tex Secs. 4.4, 5.
+Thoreau et al. 2022 (p3-VAE).
 """
 import argparse
 import csv
@@ -41,7 +44,7 @@ import torch.nn as nn
 
 import envs
 import vae
-from agent import TD3, HERBuffer, TD3Config, oracle_goal_index, set_seed
+from agent import TD3, HERBuffer, TD3Config, arg, oracle_goal_index
 
 METHODS = ("pirig", "rig", "skewfit", "ccrig", "oracle")
 LATENT_METHODS = METHODS[:4]
@@ -50,32 +53,58 @@ LATENT_METHODS = METHODS[:4]
 @dataclass
 class Config:
     """Budget and hyper-parameters of one run; every field is a flag of `python pirig.py`."""
-    # Fig. 1, stage 1: random interaction data
-    n_collect: int = 10_000          # frames of random exploration for VAE training (RIG: 10k)
-    labelled_fraction: float = 0.1   # share of frames keeping their simulator state z_I* (Eq. 8)
+    # Fig. 1, stage 1: exploration data
+    n_collect: int = arg(10_000, "frames of exploration data for VAE training (RIG: 10k)")
+    labelled_fraction: float = arg(0.1, "share of frames keeping their simulator state z_I* (Eq. 8)")
     # stage 2: representation
-    vae_epochs: int = 12             # passes over the collected frames
-    vae_batch: int = 64              # VAE minibatch
-    dim_E: int = 2                   # |z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims
+    vae_epochs: int = arg(12, "passes of the VAE over the collected frames")
+    vae_batch: int = arg(64, "VAE minibatch")
+    dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims")
     # stage 3: RL with imagined goals
-    epochs: int = 30                 # RL epochs (paper: 300); one evaluation per epoch
-    steps_per_epoch: int = 1000      # env steps per epoch
-    explore_starts: float = 0.5      # share of training episodes from env.reset(explore=True) (evaluation: nominal)
-    n_candidates: int = 100          # N, candidates from p(z) per PI-RIG goal (Sec. 4.4 step 1)
-    skew_alpha: float = -1.0         # alpha of Skew-Fit's weights p^(x)^alpha
-    skew_K: int = 10                 # importance samples of Skew-Fit's p^(x)
-    skew_pool: int = 1000            # replay frames scored by p^(x) at each Skew-Fit retrain
-    skew_retrain_every: int = 3      # epochs between Skew-Fit's online VAE retrains
-    skew_retrain_steps: int = 100    # gradient steps of one Skew-Fit retrain
+    epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch")
+    steps_per_epoch: int = arg(1000, "env steps per epoch")
+    explore_starts: float = arg(0.5, "share of training episodes from env.reset(explore=True)")
+    n_candidates: int = arg(100, "N, candidates from p(z) per PI-RIG goal (Sec. 4.4 step 1)")
+    skew_alpha: float = arg(-1.0, "alpha of Skew-Fit's weights p^(x)^alpha")
+    skew_K: int = arg(10, "importance samples of Skew-Fit's p^(x)")
+    skew_pool: int = arg(1000, "replay frames scored by p^(x) at each Skew-Fit retrain")
+    skew_retrain_every: int = arg(3, "epochs between Skew-Fit's online VAE retrains")
+    skew_retrain_steps: int = arg(100, "gradient steps of one Skew-Fit retrain")
     # stage 4: evaluation
-    eval_goals: int = 10             # fixed evaluation goals (the same for every method)
-    eval_seed: int = 10_000          # seed of the evaluation goals, separate from training
-    validity_goals: int = 1000       # imagined goals judged for the goal validity rate
-    regressor_epochs: int = 8        # passes of the independent state regressor over the frames
-    oracle_goal: str = "object"      # the Oracle's goal: "object" part of the env goal, or the whole "state"
-    seed: int = 0                    # seed of everything else
-    cache_dir: str = ""              # where the per-(env, seed) dataset and regressor are cached ("" = none)
-    td3: TD3Config = field(default_factory=TD3Config)  # the agent (agent.py)
+    eval_goals: int = arg(10, "fixed evaluation goals (the same for every method)")
+    eval_seed: int = arg(10_000, "seed of the evaluation goals and resets, separate from training")
+    validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate")
+    regressor_epochs: int = arg(8, "passes of the validity judge (state regressor) over the frames")
+    oracle_goal: str = arg("object", "the Oracle's goal: the 'object' part of the env goal, or the whole 'state'")
+    seed: int = arg(0, "seed of the run; every other seed derives from it (seeds_of)")
+    cache_dir: str = arg("", "folder caching the per-(env, seed) data and judge ('' = no cache)")
+    td3: TD3Config = field(default_factory=TD3Config, metadata=dict(help="the agent (agent.py)"))
+
+
+# ----------------------------------------------------------------------------------------------
+# Seeds: every seed of a run is named here
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Seeds:
+    run: int         # numpy's and torch's global state, the training rng, torch's prior-draw generator
+    data: int        # stage 1: the exploration data (shared by every method of an env and seed)
+    judge: int       # the validity judge's split and initialisation
+    agent: int       # TD3's exploration noise
+    eval_goals: tuple  # the fixed evaluation goals
+    eval_reset: int  # reset seed of evaluation episode 0; episode i resets with eval_reset + i
+
+
+def seeds_of(cfg):
+    """The derived seeds of a run (a prime stride keeps the evaluation resets of seeds apart)."""
+    s = cfg.seed
+    return Seeds(run=s, data=s + 1, judge=s + 2, agent=s, eval_goals=(cfg.eval_seed, s),
+                 eval_reset=cfg.eval_seed + 7919 * s)
+
+
+def seed_everything(seed):
+    """The one seeding function: numpy's and torch's global generators."""
+    np.random.seed(seed)
+    torch.manual_seed(seed)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -90,6 +119,7 @@ def write_atomic(path, data):
 
 
 def save_torch_atomic(obj, path):
+    """torch.save of plain tensors, numbers and dicts (loadable with weights_only=True), atomically."""
     buf = io.BytesIO()
     torch.save(obj, buf)
     write_atomic(path, buf.getvalue())
@@ -105,6 +135,7 @@ def save_png(fig, path, dpi=110):
 
 
 def write_csv_atomic(path, rows):
+    """rows (a list of dicts with the same keys) as CSV, atomically."""
     out = io.StringIO()
     w = csv.DictWriter(out, fieldnames=list(rows[0]))
     w.writeheader()
@@ -124,12 +155,12 @@ def cached(path, make, load, save):
 
 
 # ----------------------------------------------------------------------------------------------
-# Stage 1-2: data and the method's VAE
+# Stages 1-2: data and the method's VAE
 # ----------------------------------------------------------------------------------------------
 def collect_dataset(env, cfg):
-    """Fig. 1 stage 1: random-exploration frames with their states; cached per (env, seed)."""
+    """Fig. 1 stage 1: exploration frames with their states; cached per (env, seed)."""
     def make():
-        return envs.collect(env, cfg.n_collect, np.random.default_rng(cfg.seed + 1))
+        return envs.collect(env, cfg.n_collect, np.random.default_rng(seeds_of(cfg).data))
 
     def save(d, p):
         buf = io.BytesIO()
@@ -144,37 +175,11 @@ def collect_dataset(env, cfg):
     return cached(path, make, load, save)
 
 
-def build_vae(method, env, data, cfg):
-    """The method's image model; every latent method gets the p3-VAE's total latent size."""
-    dim_I = len(envs.SCENE[env.name]["state_names"])
-    latent_dim = dim_I + cfg.dim_E
-    if method == "pirig":
-        mean, std = vae.state_normaliser(data["state"])
-        return vae.P3VAE(env.name, env.camera_matrix(), mean, std, dim_E=cfg.dim_E)
-    if method == "ccrig":
-        # Half of the latent describes the episode's context x_0 (Nair et al. 2020 use 4 + 4 = 8 of 16)
-        return vae.ConditionalVAE(z_dim=latent_dim, context_dim=max(2, latent_dim // 2))
-    return vae.BetaVAE(latent_dim=latent_dim)
-
-
-class Encoder:
-    """Frames -> the agent's vectors for one method (mu of q(z|x); CC-RIG: [mu_z, c(x_0)])."""
-
-    def __init__(self, method, model):
-        self.method, self.model = method, model
-
-    @torch.no_grad()
-    def __call__(self, images, x0=None):
-        images = np.asarray(images)
-        single = images.ndim == 3
-        x = images[None] if single else images  # (84, 84, 3) -> (1, 84, 84, 3)
-        if self.method == "ccrig":
-            x0 = np.repeat(np.asarray(x0).reshape(1, *x.shape[1:]), len(x), 0)  # one context frame per image
-            z = self.model.encode(x, x0)
-        else:
-            z = self.model.encode(x)
-        z = z.numpy().astype(np.float32)
-        return z[0] if single else z
+def fit_vae(method, env, data, cfg, log=print):
+    """Fig. 1 stage 2: the method's image model trained on the exploration frames -> (model, history)."""
+    model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], cfg.dim_E)
+    vae_data = vae.prepare_data(data, cfg.labelled_fraction, seed=cfg.seed)
+    return model, vae.train_vae(model, vae_data, cfg.vae_epochs, cfg.vae_batch, seed=cfg.seed, log=log)
 
 
 def latent_reward(achieved_goal, goal):
@@ -240,14 +245,135 @@ def skew_weights(log_p, alpha):
     return w / w.sum()
 
 
-class SkewFit:
-    """Skew-Fit's online part: score replay frames by p^(x), draw goals and retraining data
-    proportional to p^(x)^alpha, retrain the VAE, re-encode the replay buffer."""
+# ----------------------------------------------------------------------------------------------
+# Stage 3: one goal space per method (everything that differs between the methods)
+# ----------------------------------------------------------------------------------------------
+class GoalSpace:
+    """RIG's goal space (Nair et al. 2018), the base of the latent methods.
 
-    def __init__(self, model, cfg, rng):
-        self.model, self.cfg, self.rng = model, cfg, rng
+    The agent observes mu(x) of q(z|x) and is rewarded -||z - z_g|| (Eq. 4); the behaviour goal of
+    an episode and HER's "env" relabel goals are prior samples z ~ N(0, I). Subclasses change only
+    what differs for their method."""
+
+    latent = True   # does the agent work in a VAE's latent space (else true states)
+    images = False  # does the replay buffer keep the frames (Skew-Fit re-encodes them)
+
+    def __init__(self, env, model, cfg, rng, generator):
+        self.env, self.model, self.cfg, self.rng, self.generator = env, model, cfg, rng, generator
+        self.obs_dim = self.goal_dim = model.latent_dim if model is not None else None
+
+    @torch.no_grad()
+    def encode(self, images, x0=None):
+        """Frames (84, 84, 3) or (B, 84, 84, 3) uint8 -> mu of q(z|x) as float32 numpy."""
+        images = np.asarray(images)
+        single = images.ndim == 3
+        x = images[None] if single else images  # (84, 84, 3) -> (1, 84, 84, 3)
+        z = self.model.encode(x).numpy().astype(np.float32)
+        return z[0] if single else z
+
+    def observe(self, obs, x0):
+        """What the agent sees of obs; x0 is the episode's first frame (CC-RIG's context)."""
+        return self.encode(obs["image"], x0)
+
+    def achieved(self, obs, observation):
+        """The achieved goal of obs (latent methods: the observation itself)."""
+        return observation
+
+    def reward(self, achieved_goal, goal):
+        return latent_reward(achieved_goal, goal)
+
+    def begin_epoch(self, seeds, explore):
+        """Called with the reset seeds and exploration-start flags of the epoch's episodes."""
+
+    def episode_goal(self, k, obs):
+        """The behaviour goal of the epoch's k-th episode, which starts at obs."""
+        return prior_goal(self.model, self.generator)
+
+    def env_goals(self, n, rng):
+        """HER's "env" relabel goals: n draws of the method's goal distribution."""
+        return rng.standard_normal((n, self.goal_dim)).astype(np.float32)
+
+    def end_epoch(self, epoch, buffer):
+        """Called after the epoch's episodes and updates, before its evaluation."""
+
+    def eval_goal(self, obs, x_goal, x0):
+        """The evaluation goal (goal image x_goal) in the agent's goal space."""
+        return self.encode(x_goal, x0)
+
+    @torch.no_grad()
+    def imagined(self, n, data):
+        """n latent goals as the method's sampler proposes them (for the goal validity rate)."""
+        return self.model.sample_prior(n, generator=self.generator)
+
+
+class PIRIGGoals(GoalSpace):
+    """PI-RIG: behaviour goals from Eq. (11), p(z) P(z) R(z | s_t), by Sec. 4.4's four steps."""
+
+    def begin_epoch(self, seeds, explore):
+        # All of the epoch's goals in one batched RK4 rollout, each from its own first frame
+        # (resets are seeded, so the frame is known before the episode runs)
+        starts = np.stack([self.env.reset(seed=int(sd), explore=bool(ex))[0]["image"]
+                           for sd, ex in zip(seeds, explore)])  # (n_episodes, 84, 84, 3)
+        self.goals = pirig_goal(self.model, self.encode(starts), self.cfg.n_candidates,
+                                self.env.max_episode_steps, self.rng, self.generator)
+
+    def episode_goal(self, k, obs):
+        return self.goals[k]
+
+    @torch.no_grad()
+    def imagined(self, n, data):
+        """Eq. (11) from the current states of n random real frames."""
+        starts = data["image"][self.rng.choice(len(data["image"]), n)]
+        z_now = self.model.encode(starts).numpy()
+        H = self.env.max_episode_steps
+        return torch.as_tensor(np.concatenate([
+            pirig_goal(self.model, z_now[i:i + 100], self.cfg.n_candidates, H, self.rng, self.generator)
+            for i in range(0, n, 100)]))
+
+
+class CCRIGGoals(GoalSpace):
+    """CC-RIG: z_g = [z ~ N(0, I), c(x_0)]; the agent's latent is [mu_z(x | x_0), c(x_0)]."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.contexts = []  # c(x_0) of the episodes so far: the context of HER's "env" goals
+
+    @torch.no_grad()
+    def encode(self, images, x0=None):
+        images = np.asarray(images)
+        single = images.ndim == 3
+        x = images[None] if single else images  # (84, 84, 3) -> (1, 84, 84, 3)
+        x0 = np.repeat(np.asarray(x0).reshape(1, *x.shape[1:]), len(x), 0)  # one context frame per image
+        z = self.model.encode(x, x0).numpy().astype(np.float32)
+        return z[0] if single else z
+
+    def episode_goal(self, k, obs):
+        goal = prior_goal(self.model, self.generator, obs["image"])
+        self.contexts.append(goal[self.model.z_dim:])
+        return goal
+
+    def env_goals(self, n, rng):
+        # The buffer does not know a transition's episode context: pair the prior z with a past one
+        return np.concatenate([rng.standard_normal((n, self.model.z_dim)).astype(np.float32),
+                               np.stack(self.contexts)[rng.integers(len(self.contexts), size=n)]], 1)
+
+    @torch.no_grad()
+    def imagined(self, n, data):
+        x0 = data["image"][self.rng.choice(np.flatnonzero(data["episode_start"]), n)]
+        return self.model.sample_prior(x0, generator=self.generator)
+
+
+class SkewFitGoals(GoalSpace):
+    """Skew-Fit: score replay frames by p^(x), draw goals and retraining data proportional to
+    p^(x)^alpha, retrain the VAE online, re-encode the replay buffer. Until the first retrain the
+    goals are prior samples, as RIG's."""
+
+    images = True
+
+    def __init__(self, *args):
+        super().__init__(*args)
         self.pool, self.weights = None, None
-        self.opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-3)
 
     def score(self, buffer):
         """p^(x) of a random subset of the stored frames -> skewed weights over that pool."""
@@ -258,14 +384,13 @@ class SkewFit:
                                 for i in range(0, len(self.pool), 256)])
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
 
-    def retrain(self, buffer, encode):
-        """Fit the VAE to frames drawn proportional to p^(x)^alpha, then score a fresh pool with the
-        retrained model and refresh the buffer's latents.
-
-        The training draws use the weights of the last scoring (the first retrain scores first), as
-        rlkit's online VAE trains on the priorities of its last latent refresh: one scoring per
-        retrain, not two (at 1000 frames x K = 10 a scoring is ~10 s on one core).
-        """
+    def end_epoch(self, epoch, buffer):
+        """Every skew_retrain_every epochs: fit the VAE to frames drawn proportional to p^(x)^alpha,
+        then score a fresh pool with the retrained model and refresh the buffer's latents. The
+        training draws use the weights of the last scoring (the first retrain scores first), as
+        rlkit's online VAE trains on the priorities of its last latent refresh."""
+        if epoch % self.cfg.skew_retrain_every:
+            return
         if self.pool is None:
             self.score(buffer)
         self.model.train()
@@ -277,10 +402,53 @@ class SkewFit:
             self.opt.step()
         self.model.eval()
         self.score(buffer)  # weights of the retrained model: goals now, training data next time
-        buffer.relabel_all(encode)
+        buffer.relabel_all(lambda imgs: self.encode(imgs))
 
-    def goal_image(self):
-        return self.pool[self.rng.choice(len(self.pool), p=self.weights)]
+    def episode_goal(self, k, obs):
+        if self.pool is None:
+            return super().episode_goal(k, obs)
+        return self.encode(self.pool[self.rng.choice(len(self.pool), p=self.weights)])  # a frame ~ p^(x)^alpha
+
+    @torch.no_grad()
+    def imagined(self, n, data):
+        """Skew-Fit proposes replay frames drawn proportional to p^(x)^alpha, seen through its VAE."""
+        pool = self.pool if self.pool is not None else data["image"]
+        return self.model.encode(pool[self.rng.choice(len(pool), n, p=self.weights)])
+
+
+class OracleGoals(GoalSpace):
+    """Oracle: true states; its goal is the part of the true goal Config.oracle_goal selects,
+    its reward -||achieved - goal|| on that part (env.compute_reward)."""
+
+    latent = False
+
+    def __init__(self, env, model, cfg, rng, generator):
+        super().__init__(env, model, cfg, rng, generator)
+        self.gi = oracle_goal_index(env, cfg.oracle_goal)  # the part of the true goal it is given
+        self.obs_dim, self.goal_dim = env.state_dim, len(self.gi)
+        self.pool = np.stack([env.sample_goal(rng)[self.gi] for _ in range(10_000)]).astype(np.float32)
+
+    def observe(self, obs, x0):
+        return obs["state"]
+
+    def achieved(self, obs, observation):
+        return obs["achieved_goal"][self.gi]
+
+    def reward(self, achieved_goal, goal):
+        return self.env.compute_reward(achieved_goal, goal)
+
+    def episode_goal(self, k, obs):
+        return obs["desired_goal"][self.gi]
+
+    def env_goals(self, n, rng):
+        return self.pool[rng.integers(len(self.pool), size=n)]
+
+    def eval_goal(self, obs, x_goal, x0):
+        return obs["desired_goal"][self.gi]
+
+
+GOAL_SPACES = {"pirig": PIRIGGoals, "rig": GoalSpace, "skewfit": SkewFitGoals, "ccrig": CCRIGGoals,
+               "oracle": OracleGoals}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -289,7 +457,7 @@ class SkewFit:
 def evaluation_goals(env, cfg):
     """The fixed evaluation goals and their images: a function of (env, eval_seed, seed) only,
     so every method of one seed is evaluated on the same goals."""
-    rng = np.random.default_rng([cfg.eval_seed, cfg.seed])
+    rng = np.random.default_rng(list(seeds_of(cfg).eval_goals))
     goals = np.stack([env.sample_goal(rng) for _ in range(cfg.eval_goals)])
     images = np.stack([env.render_goal(g) for g in goals])  # (E, 84, 84, 3) uint8
     return goals, images
@@ -300,39 +468,29 @@ def image_distance(x, x_goal):
     return float(np.linalg.norm((x.astype(np.float32) - x_goal.astype(np.float32)).ravel() / 255.0))
 
 
-def eval_seed_of(cfg, i):
-    """Reset seed of the i-th evaluation episode (separate from the training seeds)."""
-    return cfg.eval_seed + 7919 * cfg.seed + i
-
-
-def eval_episode(env, method, agent, encode, goal, x_goal, seed, frames=None, oracle_goal="object"):
-    """One deterministic episode toward `goal` (goal image x_goal); returns the last obs, its
-    info, and for latent methods (mu(x_T), z_g), else (None, None)."""
+def eval_episode(env, space, agent, goal, x_goal, seed, frames=None):
+    """One deterministic episode toward `goal` (goal image x_goal) -> (last obs, its info, the
+    agent's last observation, its goal); frames, if a list, collects the episode's images."""
     obs, info = env.reset(seed=seed, goal=goal)
     x0 = obs["image"]  # the episode's first frame: CC-RIG's context (ignored by the others)
-    if method == "oracle":
-        observe, z_g = (lambda o: o["state"]), obs["desired_goal"][oracle_goal_index(env, oracle_goal)]
-    else:
-        observe, z_g = (lambda o: encode(o["image"], x0)), encode(x_goal, x0)
+    z_g, o = space.eval_goal(obs, x_goal, x0), space.observe(obs, x0)
     for _ in range(env.max_episode_steps):
-        obs, _, terminated, truncated, info = env.step(agent.act(observe(obs), z_g))  # obs = next_obs
+        obs, _, terminated, truncated, info = env.step(agent.act(o, z_g))
+        o = space.observe(obs, x0)  # obs = next_obs
         if frames is not None:
             frames.append(obs["image"])
         if terminated or truncated:
             break
-    if method == "oracle":
-        return obs, info, None, None
-    return obs, info, observe(obs), z_g
+    return obs, info, o, z_g
 
 
-def evaluate(env, method, agent, encode, eval_goals, cfg):
+def evaluate(env, space, agent, eval_goals, seeds):
     """Stage 4: the paper's metrics at the last step of one episode per fixed goal (means)."""
     rows = []
     for i, (goal, x_g) in enumerate(zip(*eval_goals)):
-        obs, info, z_T, z_g = eval_episode(env, method, agent, encode, goal, x_g, eval_seed_of(cfg, i),
-                                           oracle_goal=cfg.oracle_goal)
+        obs, info, z_T, z_g = eval_episode(env, space, agent, goal, x_g, seeds.eval_reset + i)
         rows.append(dict(object_distance=info["object_distance"], hand_distance=info["hand_distance"],
-                         vae_distance=float("nan") if z_T is None else float(np.linalg.norm(z_T - z_g)),
+                         vae_distance=float(np.linalg.norm(z_T - z_g)) if space.latent else float("nan"),
                          image_distance=image_distance(obs["image"], x_g), success=float(info["success"])))
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
@@ -361,8 +519,9 @@ def train_state_regressor(data, env, cfg, log=print):
     """Fit the judge on 90% of the frames. Returns dict(model, error, real_valid_rate): its held-out
     mean absolute error per state component, and the share of held-out REAL frames whose read-off
     state is_valid accepts (the ceiling any method's validity rate can reach under this judge)."""
-    torch.manual_seed(cfg.seed + 2)
-    rng = np.random.default_rng(cfg.seed + 2)
+    seed = seeds_of(cfg).judge
+    seed_everything(seed)
+    rng = np.random.default_rng(seed)
     n = len(data["image"])
     perm = rng.permutation(n)
     test, train = perm[: n // 10], perm[n // 10:]
@@ -389,32 +548,20 @@ def train_state_regressor(data, env, cfg, log=print):
     return dict(model=model, error={k: float(e) for k, e in zip(names, err)}, real_valid_rate=real_valid)
 
 
-@torch.no_grad()
-def imagined_goals(method, model, n, data, cfg, rng, generator, skew=None, horizon=50):
-    """n goals as the method's sampler proposes them, decoded to images (n, 3, 84, 84) in [0, 1]."""
-    if method == "rig":
-        z = model.sample_prior(n, generator=generator)
-    elif method == "skewfit":
-        # Skew-Fit proposes replay frames drawn proportional to p^(x)^alpha; decoded through its VAE
-        pool = skew.pool if skew is not None and skew.pool is not None else data["image"]
-        w = skew.weights if skew is not None and skew.weights is not None else None
-        z = model.encode(pool[rng.choice(len(pool), n, p=w)])
-    elif method == "ccrig":
-        x0 = data["image"][rng.choice(np.flatnonzero(data["episode_start"]), n)]
-        z = model.sample_prior(x0, generator=generator)
-    else:  # pirig: Eq. (11) from current states of real frames
-        starts = data["image"][rng.choice(len(data["image"]), n)]
-        z_now = model.encode(starts).numpy()
-        z = torch.as_tensor(np.concatenate([pirig_goal(model, z_now[i:i + 100], cfg.n_candidates, horizon, rng, generator)
-                                            for i in range(0, n, 100)]))
-    return model.decode(z)
-
-
 def validity_judge(env, data, cfg, log=print):
     """The state regressor of (env, seed), trained once and cached beside the data."""
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_{cfg.n_collect}_{cfg.regressor_epochs}.pt")
-    return cached(path, lambda: train_state_regressor(data, env, cfg, log),
-                  lambda p: torch.load(p, weights_only=False), save_torch_atomic)
+
+    def save(judge, p):  # a plain state dict and numbers: loading it runs no code
+        save_torch_atomic({**judge, "model": judge["model"].state_dict()}, p)
+
+    def load(p):
+        judge = torch.load(p, weights_only=True)
+        model = StateRegressor(np.zeros(env.state_dim, np.float32), np.ones(env.state_dim, np.float32))
+        model.load_state_dict(judge["model"])
+        return {**judge, "model": model.eval()}
+
+    return cached(path, lambda: train_state_regressor(data, env, cfg, log), load, save)
 
 
 def prepare_shared(env_name, cfg, log=print):
@@ -468,87 +615,47 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     cfg = cfg or Config()
+    tag = f"{method}/{env_name}/seed{cfg.seed}"
     torch.set_num_threads(1)
-    rng = set_seed(cfg.seed)  # the one seeding function (agent.py); evaluation has its own seed
-    generator = torch.Generator().manual_seed(cfg.seed)
-    env = envs.make(env_name)
+    seeds = seeds_of(cfg)
+    seed_everything(seeds.run)
+    rng, generator = np.random.default_rng(seeds.run), torch.Generator().manual_seed(seeds.run)
+    env, t_start = envs.make(env_name), time.time()
+    H = env.max_episode_steps
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
-    t_start = time.time()
-    tag = f"{method}/{env_name}/seed{cfg.seed}"
-    H = env.max_episode_steps
 
-    # Stage 1: random interaction data (shared by every method of this env and seed)
-    data = None
+    # Stages 1-2: exploration data (shared by every method of this env and seed), the method's VAE
+    data, model, vae_history = None, None, []
     if method != "oracle":
         log(f"[{tag}] collecting {cfg.n_collect} frames")
         data = collect_dataset(env, cfg)
-
-    # Stage 2: the method's representation
-    model, vae_history, encode = None, [], None
-    if method != "oracle":
-        model = build_vae(method, env, data, cfg)
-        vae_data = vae.prepare_data(data, cfg.labelled_fraction, seed=cfg.seed)
-        vae_history = vae.train_vae(model, vae_data, cfg.vae_epochs, cfg.vae_batch, seed=cfg.seed,
-                                    log=lambda s: log(f"[{tag}] {s}"))
-        encode = Encoder(method, model)
+        with torch.random.fork_rng(devices=[]):  # the VAE's draws leave the agent's initial weights alone
+            model, vae_history = fit_vae(method, env, data, cfg, log=lambda s: log(f"[{tag}] {s}"))
 
     # Stage 3: RL in the method's goal space
-    if method == "oracle":
-        gi = oracle_goal_index(env, cfg.oracle_goal)  # the part of the true goal it is given
-        obs_dim, goal_dim = env.state_dim, len(gi)
-        reward_fn = env.compute_reward  # -||ag - g|| of the parts it is given
-        pool = np.stack([env.sample_goal(rng)[gi] for _ in range(10_000)]).astype(np.float32)
-        env_goals = lambda n, r: pool[r.integers(len(pool), size=n)]  # noqa: E731
-    else:
-        obs_dim = goal_dim = model.latent_dim
-        reward_fn = latent_reward
-        if method == "ccrig":
-            contexts = []  # c(x_0) of the episodes seen so far: the "env" relabel goals' context
-            env_goals = lambda n, r: np.concatenate(  # noqa: E731
-                [r.standard_normal((n, model.z_dim)).astype(np.float32),
-                 np.stack(contexts)[r.integers(len(contexts), size=n)]], 1)
-        else:
-            env_goals = lambda n, r: r.standard_normal((n, goal_dim)).astype(np.float32)  # noqa: E731
-    agent = TD3(obs_dim, goal_dim, env.action_dim, dataclasses.replace(cfg.td3, seed=cfg.seed))
-    buffer = HERBuffer(obs_dim, goal_dim, env.action_dim, H, min(cfg.td3.capacity, cfg.epochs * cfg.steps_per_epoch + H),
-                       reward_fn, env_goal_sampler=env_goals, fractions=cfg.td3.fractions,
-                       image_shape=(84, 84, 3) if method == "skewfit" else None)
-    skew = SkewFit(model, cfg, rng) if method == "skewfit" else None
+    space = GOAL_SPACES[method](env, model, cfg, rng, generator)
+    agent = TD3(space.obs_dim, space.goal_dim, env.action_dim, cfg.td3, seed=seeds.agent)
+    buffer = HERBuffer(space.obs_dim, space.goal_dim, env.action_dim, H,
+                       min(cfg.td3.capacity, cfg.epochs * cfg.steps_per_epoch + H), space.reward,
+                       env_goal_sampler=space.env_goals, fractions=cfg.td3.fractions,
+                       image_shape=(84, 84, 3) if space.images else None)
     eval_goals = evaluation_goals(env, cfg)
-
-    history, t_env, owed = [], 0, 0.0
-    t_rl = time.time()
+    history, t_env, owed, t_rl = [], 0, 0.0, time.time()
     for epoch in range(1, cfg.epochs + 1):
         t_epoch, steps0 = time.time(), t_env
         n_episodes = -(-(epoch * cfg.steps_per_epoch - t_env) // H)
-        seeds = rng.integers(2 ** 31, size=n_episodes)
+        seeds_ep = rng.integers(2 ** 31, size=n_episodes)
         # Training episodes start from an exploration start (hand next to the object, ...) with
         # probability explore_starts, else from the nominal reset; every evaluation is nominal.
         explore = rng.random(n_episodes) < cfg.explore_starts
-        if method == "pirig":
-            # Eq. (11) for all of this epoch's episodes in one batched RK4 rollout, each from its own
-            # first frame (resets are seeded, so the frame is known before the episode runs)
-            starts = np.stack([env.reset(seed=int(sd), explore=bool(ex))[0]["image"]
-                               for sd, ex in zip(seeds, explore)])
-            pirig_goals = pirig_goal(model, encode(starts), cfg.n_candidates, H, rng, generator)
-        for episode, seed in enumerate(seeds):
-            obs, _ = env.reset(seed=int(seed), explore=bool(explore[episode]))
+        space.begin_epoch(seeds_ep, explore)
+        for k, seed in enumerate(seeds_ep):
+            obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]))
             x0 = obs["image"]
-            if method == "oracle":
-                s, goal = obs["state"], obs["desired_goal"][gi]
-            else:
-                s = encode(x0, x0)
-                if method == "pirig":
-                    goal = pirig_goals[episode]
-                elif method == "ccrig":
-                    goal = prior_goal(model, generator, x0)
-                    contexts.append(goal[model.z_dim:])
-                elif method == "skewfit" and skew.pool is not None:
-                    goal = encode(skew.goal_image())  # a replay frame drawn ~ p^(x)^alpha
-                else:  # rig (and skewfit before its first retrain): the prior
-                    goal = prior_goal(model, generator)
-            o, ag, acts, imgs = [s], [obs["achieved_goal"][gi] if method == "oracle" else s], [], [x0]
+            o = [space.observe(obs, x0)]
+            goal = space.episode_goal(k, obs)  # Fig. 1: the imagined (or true) goal of the episode
+            ag, acts, imgs = [space.achieved(obs, o[0])], [], [x0]
             for _ in range(H):
                 if t_env < cfg.td3.start_steps:
                     a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
@@ -556,51 +663,33 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
                     a = agent.explore(o[-1], goal)
                 obs, _, terminated, truncated, _ = env.step(a)  # obs = next_obs
                 t_env += 1
-                if method == "oracle":
-                    o.append(obs["state"]), ag.append(obs["achieved_goal"][gi])
-                else:
-                    z = encode(obs["image"], x0)
-                    o.append(z), ag.append(z), imgs.append(obs["image"])
+                o.append(space.observe(obs, x0))
+                ag.append(space.achieved(obs, o[-1]))
                 acts.append(a)
+                imgs.append(obs["image"])
                 if terminated or truncated:  # truncation is a time limit, not a terminal: bootstrap
                     break
             buffer.add_episode(np.stack(o), np.stack(ag), np.stack(acts), goal,
-                               images=np.stack(imgs) if method == "skewfit" else None)
-            # Gradient steps owed for this episode's env steps
+                               images=np.stack(imgs) if space.images else None)
+            # Eq. (2): the gradient steps owed for this episode's env steps, on HER-relabelled batches
             if t_env >= min(cfg.td3.start_steps, cfg.td3.batch_size):
                 owed += cfg.td3.updates_per_step * len(acts)
                 while owed >= 1:
                     agent.update(buffer.sample(cfg.td3.batch_size, rng))
                     owed -= 1
-        if skew is not None and epoch % cfg.skew_retrain_every == 0:
-            skew.retrain(buffer, lambda imgs: encode(imgs))
+        space.end_epoch(epoch, buffer)
         # Stage 4: evaluation on the fixed goals
-        metrics = evaluate(env, method, agent, encode, eval_goals, cfg)
+        metrics = evaluate(env, space, agent, eval_goals, seeds)
         now = time.time()
-        row = dict(epoch=epoch, env_steps=t_env, **metrics,
-                   steps_per_s=round((t_env - steps0) / (now - t_epoch), 1), wall_s=round(now - t_start, 1))
-        history.append(row)
-        eta = (now - t_rl) / epoch * (cfg.epochs - epoch)
-        log(f"[{tag}] epoch {epoch}/{cfg.epochs} | env steps {t_env} | {row['steps_per_s']:.0f} steps/s | "
-            f"object {metrics['object_distance']:.4f} | hand {metrics['hand_distance']:.4f} | "
-            f"vae {metrics['vae_distance']:.3f} | image {metrics['image_distance']:.2f} | "
-            f"success {metrics['success']:.2f} | ETA {eta:.0f} s")
+        history.append(dict(epoch=epoch, env_steps=t_env, **metrics,
+                            steps_per_s=round((t_env - steps0) / (now - t_epoch), 1), wall_s=round(now - t_start, 1)))
+        log(epoch_line(tag, history[-1], (now - t_rl) / epoch * (cfg.epochs - epoch), cfg.epochs))
         if out_dir:
             write_csv_atomic(os.path.join(out_dir, "progress.csv"), history)
 
-    # Goal validity rate of the method's imagined goals (beyond the paper)
     validity = dict(goal_validity_rate=None, regressor_error=None)
-    if method != "oracle":
-        judge = validity_judge(env, data, cfg, log=lambda s: log(f"[{tag}] {s}"))
-        images = imagined_goals(method, model, cfg.validity_goals, data, cfg, rng, generator, skew, H)
-        _, valid = goal_validity(env, judge["model"], images)
-        validity = dict(goal_validity_rate=float(valid.mean()), regressor_error=judge["error"],
-                        judge_real_valid_rate=judge["real_valid_rate"])
-        log(f"[{tag}] goal validity rate {valid.mean():.3f} of {len(valid)} imagined goals")
-        if out_dir:
-            save_goal_grid(images, valid, os.path.join(out_dir, "imagined_goals.png"),
-                           f"{method} on {env_name}: imagined goals (green = valid, red = invalid)")
-
+    if space.latent:
+        validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
     final = dict(env=env_name, method=method, seed=cfg.seed, **history[-1], **validity,
                  vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
                  eval_goals=eval_goals[0].tolist(), config=dataclasses.asdict(cfg))
@@ -614,32 +703,49 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     return final
 
 
+def epoch_line(tag, row, eta, epochs):
+    """The progress line of one epoch (row: one row of progress.csv)."""
+    return (f"[{tag}] epoch {row['epoch']}/{epochs} | env steps {row['env_steps']} | "
+            f"{row['steps_per_s']:.0f} steps/s | object {row['object_distance']:.4f} | "
+            f"hand {row['hand_distance']:.4f} | vae {row['vae_distance']:.3f} | "
+            f"image {row['image_distance']:.2f} | success {row['success']:.2f} | ETA {eta:.0f} s")
+
+
+def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
+    """Beyond the paper: the share of the method's imagined goals (decoded) the judge finds valid."""
+    judge = validity_judge(env, data, cfg, log=lambda s: log(f"[{tag}] {s}"))
+    with torch.no_grad():
+        images = space.model.decode(space.imagined(cfg.validity_goals, data))  # (n, 3, 84, 84)
+    _, valid = goal_validity(env, judge["model"], images)
+    log(f"[{tag}] goal validity rate {valid.mean():.3f} of {len(valid)} imagined goals")
+    if out_dir:
+        save_goal_grid(images, valid, os.path.join(out_dir, "imagined_goals.png"),
+                       f"{tag.split('/')[0]} on {env.name}: imagined goals (green = valid, red = invalid)")
+    return dict(goal_validity_rate=float(valid.mean()), regressor_error=judge["error"],
+                judge_real_valid_rate=judge["real_valid_rate"])
+
+
 # ----------------------------------------------------------------------------------------------
 # Looking at a trained policy, and the command line (plumbing)
 # ----------------------------------------------------------------------------------------------
 def load_run(run_dir):
-    """Rebuild (env, method, cfg, model, agent, encode) of a finished run from its files."""
+    """Rebuild (env, cfg, goal space, agent) of a finished run from its plain files."""
     with open(os.path.join(run_dir, "final.json")) as f:
         final = json.load(f)
     c = dict(final["config"])
-    c.setdefault("oracle_goal", "state")  # runs from before the field existed were given the whole state
-    cfg = Config(**{**c, "td3": TD3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in c["td3"].items()})})
-    env = envs.make(final["env"])
-    method, model, encode = final["method"], None, None
+    td3 = {f.name: c["td3"][f.name] for f in dataclasses.fields(TD3Config) if f.name in c["td3"]}
+    cfg = Config(**{**{f.name: c[f.name] for f in dataclasses.fields(Config) if f.name in c},
+                    "td3": TD3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in td3.items()})})
+    env, method, model = envs.make(final["env"]), final["method"], None
     if method != "oracle":
-        n_state = len(envs.SCENE[env.name]["state_names"])
-        stub = dict(state=np.zeros((2, n_state), np.float32))  # mean/std are overwritten by the checkpoint
-        model = build_vae(method, env, stub, cfg)
-        model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt")))
+        stub = np.zeros((2, env.state_dim), np.float32)  # mean/std are overwritten by the checkpoint
+        model = vae.build_vae(method, env.name, env.camera_matrix(), stub, cfg.dim_E)
+        model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
         model.eval()  # evaluation mode for the encoder
-        encode = Encoder(method, model)
-        dim = model.latent_dim
-    else:
-        dim = None
-    goal_dim = dim or len(oracle_goal_index(env, cfg.oracle_goal))
-    agent = TD3(dim or env.state_dim, goal_dim, env.action_dim, cfg.td3)
-    agent.load_state_dict(torch.load(os.path.join(run_dir, "agent.pt"), weights_only=False))
-    return env, method, cfg, model, agent, encode
+    space = GOAL_SPACES[method](env, model, cfg, np.random.default_rng(0), None)
+    agent = TD3(space.obs_dim, space.goal_dim, env.action_dim, cfg.td3)
+    agent.load_state_dict(torch.load(os.path.join(run_dir, "agent.pt"), weights_only=True))
+    return env, cfg, space, agent
 
 
 def watch(run_dir, n_goals=3, out=None):
@@ -648,13 +754,13 @@ def watch(run_dir, n_goals=3, out=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
-    env, method, cfg, model, agent, encode = load_run(run_dir)
+    env, cfg, space, agent = load_run(run_dir)
     goals, goal_images = evaluation_goals(env, cfg)
     clips = []
     for i in range(min(n_goals, len(goals))):
         frames = []
-        eval_episode(env, method, agent, encode, goals[i], goal_images[i], eval_seed_of(cfg, i), frames, cfg.oracle_goal)
-        clips += [(f, goal_images[i], i) for f in frames]
+        eval_episode(env, space, agent, goals[i], goal_images[i], seeds_of(cfg).eval_reset + i, frames)
+        clips += [(f, goal_images[i]) for f in frames]
     fig, (ax_now, ax_goal) = plt.subplots(1, 2, figsize=(4, 2.2))
     ims = [ax.imshow(clips[0][k]) for ax, k in ((ax_now, 0), (ax_goal, 1))]
     for ax, t in ((ax_now, "policy"), (ax_goal, "goal")):
@@ -671,22 +777,23 @@ def watch(run_dir, n_goals=3, out=None):
     return out
 
 
-def add_dataclass_args(parser, cls, prefix=""):
-    """One --flag per dataclass field (nested dataclasses get a 'name.' prefix)."""
+def add_config_args(parser, cls, prefix=""):
+    """One --flag per dataclass field, with the field's help (nested dataclasses: 'name.' prefix)."""
     for f in dataclasses.fields(cls):
-        name = f"--{prefix}{f.name.replace('_', '-')}"
+        name, help_ = f"--{prefix}{f.name.replace('_', '-')}", f.metadata.get("help")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         if dataclasses.is_dataclass(default):
-            add_dataclass_args(parser, type(default), prefix=f"{prefix}{f.name}.")
+            add_config_args(parser, type(default), prefix=f"{prefix}{f.name}.")
         elif isinstance(default, bool):
-            parser.add_argument(name, type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
+            parser.add_argument(name, type=lambda s: s.lower() in ("1", "true", "yes"), default=default, help=help_)
         elif isinstance(default, tuple):
-            parser.add_argument(name, type=type(default[0]), nargs=len(default), default=default)
+            parser.add_argument(name, type=type(default[0]), nargs=len(default), default=default, help=help_)
         else:
-            parser.add_argument(name, type=type(default), default=default)
+            parser.add_argument(name, type=type(default), default=default, help=help_)
 
 
 def config_from_args(args, cls=Config, prefix=""):
+    """The dataclass cls built from the flags of add_config_args."""
     kw = {}
     for f in dataclasses.fields(cls):
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
@@ -700,17 +807,15 @@ def config_from_args(args, cls=Config, prefix=""):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1), or --watch a finished run.")
-    p.add_argument("--env", default="pusher", help=f"one of {', '.join(envs.ENVS)}")
-    p.add_argument("--method", default="pirig", help=f"one of {', '.join(METHODS)}")
+    p.add_argument("--env", default="pusher", choices=envs.ENVS, help="the environment")
+    p.add_argument("--method", default="pirig", choices=METHODS, help="the method")
     p.add_argument("--out", default="", help="run folder for progress.csv, final.json, checkpoints")
     p.add_argument("--watch", metavar="RUN_DIR", help="write RUN_DIR/watch.gif of a finished run and exit")
-    add_dataclass_args(p, Config)
+    add_config_args(p, Config)
     args = p.parse_args(argv)
     if args.watch:
         print(watch(args.watch))
         return
-    if args.env not in envs.ENVS or args.method not in METHODS:
-        p.exit(2, f"pirig.py: unknown env or method; envs: {', '.join(envs.ENVS)}; methods: {', '.join(METHODS)}\n")
     final = train(args.env, args.method, config_from_args(args), args.out or None)
     print(json.dumps({k: v for k, v in final.items() if k not in ("config", "eval_goals")}, indent=1))
 

@@ -155,6 +155,17 @@ def execute(runs, budget, out, workers, epochs=None):
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
+def t_975(df):
+    """0.975 quantile of Student's t with df degrees of freedom: a table up to 9, then the
+    Cornish-Fisher series in 1/df around the normal quantile (error < 1e-4 from df = 10 on)."""
+    if df in T_975:
+        return T_975[df]
+    z, n = 1.959964, float(df)
+    return (z + (z ** 3 + z) / (4 * n) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * n ** 2)
+            + (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / (384 * n ** 3)
+            + (79 * z ** 9 + 776 * z ** 7 + 1482 * z ** 5 - 1920 * z ** 3 - 945 * z) / (92160 * n ** 4))
+
+
 def mean_ci(values):
     """Mean and half-width of the 95% t-interval over seeds (None for one seed)."""
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], np.float64)
@@ -162,7 +173,7 @@ def mean_ci(values):
         return None, None
     if len(v) == 1:
         return float(v[0]), None
-    return float(v.mean()), float(T_975.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
+    return float(v.mean()), float(t_975(len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
 
 
 def fmt(m, ci, digits=3):

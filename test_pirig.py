@@ -66,31 +66,6 @@ def test_frame_shape_dtype_and_parts_visible(all_envs, name):
 
 
 @pytest.mark.parametrize("name", envs.ENVS)
-def test_frames_equal_mujoco_renderer_also_after_another_context_drew(all_envs, name):
-    """envs.FrameRenderer skips Renderer.render()'s make_current while its EGL context is still
-    current: its frames must equal mujoco.Renderer's bit for bit, also when a context of another
-    scene drew just before (drawing there would use the wrong GL objects) and when none is current."""
-    env = all_envs[name]
-    other = all_envs["pusher" if name != "pusher" else "reacher"]
-    reference, elsewhere = (mujoco.Renderer(e.model, 84, 84) for e in (env, other))
-
-    def draw(renderer, e):
-        renderer.update_scene(e.data, camera=e._camera)
-        return renderer.render()
-
-    env.reset(seed=5)
-    draw(elsewhere, other)
-    for a in np.random.default_rng(2).uniform(-1, 1, (4, env.action_dim)):
-        image = env.step(a)[0]["image"]  # drawn right after the other scene's context drew
-        assert np.array_equal(image, draw(reference, env))
-        draw(elsewhere, other)
-        assert np.array_equal(env.render(), image)
-    elsewhere.close()  # frees its context: none is current
-    assert np.array_equal(env.render(), image)
-    reference.close()
-
-
-@pytest.mark.parametrize("name", envs.ENVS)
 def test_seeding_is_reproducible_and_render_goal_does_not_disturb(all_envs, name):
     env = all_envs[name]
     actions = np.random.default_rng(1).uniform(-1, 1, (15, env.action_dim))
@@ -171,7 +146,7 @@ def test_no_usable_gl_names_mujoco_gl_and_the_packages(monkeypatch):
     def no_gl(*args):
         raise RuntimeError("no display")
 
-    monkeypatch.setattr(mujoco, "GLContext", no_gl)
+    monkeypatch.setattr(mujoco, "Renderer", no_gl)  # stands in for a machine without OpenGL
     env = envs.make("reacher")
     with pytest.raises(RuntimeError) as err:
         env.reset(seed=0)
@@ -287,95 +262,6 @@ def test_camera_matrix_projects_to_rendered_centroid(all_envs, name, part, colou
         assert np.linalg.norm(uvw[:2] / uvw[2] - centroid) < 2.0
 
 
-def test_pickplace_hand_shadow_lies_below_the_hand_and_changes_nothing_else():
-    plain, shaded = envs.make("pickplace"), envs.make("pickplace", hand_shadow=True)
-    P, rng = shaded.camera_matrix(), np.random.default_rng(5)
-    for _ in range(6):  # the disc = the pixels the two scenes draw differently, at the hand's (x, y) on the table
-        hand = np.append(rng.uniform((-0.15, 0.5), (0.15, 0.7)), 0.2)
-        state = np.array([*hand, 0.08, -hand[0], 0.6, shaded.scene["cube_half"]], np.float32)
-        rows, cols = np.nonzero(np.any(plain.render(state) != shaded.render(state), axis=-1))
-        assert len(rows) >= 4
-        uvw = P @ np.array([hand[0], hand[1], shaded.scene["table_z"], 1.0])
-        assert np.linalg.norm(uvw[:2] / uvw[2] - [cols.mean() + 0.5, rows.mean() + 0.5]) < 2.0
-    for env in (plain, shaded):
-        env.reset(seed=3)
-    for a in np.random.default_rng(0).uniform(-1, 1, (30, 4)):  # same dynamics; the disc follows each step
-        obs_p, obs_s = plain.step(a)[0], shaded.step(a)[0]
-        assert np.array_equal(obs_p["state"], obs_s["state"])
-    assert np.array_equal(obs_s["image"], shaded.render(obs_s["state"]))
-    assert not np.array_equal(obs_s["image"], obs_p["image"])
-    # The p3-VAE's physics layer draws the disc as one more key point where the frame has it.
-    layer = vae.PhysicsLayer(physics.PHYSICS["pickplace"], P, shadow_keypoint=True)
-    assert layer.keypoint_names[-1] == "hand_shadow" and layer.num_maps == vae.PhysicsLayer(
-        physics.PHYSICS["pickplace"], P).num_maps + 1
-    state = np.array([0.1, 0.55, 0.15, 0.08, -0.1, 0.65, shaded.scene["cube_half"]], np.float32)
-    rows, cols = np.nonzero(np.any(plain.render(state) != shaded.render(state), axis=-1))
-    peak = layer(physics.PHYSICS["pickplace"].to_ode(torch.as_tensor(state[None])))[0, layer.num_keypoints - 1]  # (84, 84)
-    r, c = np.unravel_index(int(peak.argmax()), peak.shape)
-    assert np.hypot(c - cols.mean(), r - rows.mean()) < 2.0
-    assert np.allclose(shaded.keypoints(state)["hand_shadow"][:2], state[:2])
-    with pytest.raises(ValueError, match="only pickplace"):
-        vae.PhysicsLayer(physics.PHYSICS["pusher"], envs.make("pusher").camera_matrix(), shadow_keypoint=True)
-    with pytest.raises(ValueError, match="hand_shadow"):
-        envs.make("pusher", hand_shadow=True)
-    with pytest.raises(ValueError, match="valid: hand_shadow"):
-        envs.make("pickplace", shadow=True)
-    plain.close(), shaded.close()
-
-
-@pytest.mark.parametrize("name", envs.ENVS)
-def test_camera_centre_is_the_simulators_camera_position(all_envs, name):
-    env = all_envs[name]
-    mujoco_data = env._scratch  # camera_matrix() ran mj_forward on it
-    centre = envs.camera_centre(env.camera_matrix())
-    np.testing.assert_allclose(centre, mujoco_data.cam_xpos[env._camera], atol=1e-9)
-
-
-def test_ray_split_separates_along_and_across_the_view_ray():
-    rng = np.random.default_rng(0)
-    centre, points, err = rng.normal(size=3), rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
-    along, across = vae.ray_split(err, points, centre)
-    np.testing.assert_allclose(along ** 2 + across ** 2, (err ** 2).sum(1))  # Pythagoras
-    ray = (points - centre) / np.linalg.norm(points - centre, axis=1, keepdims=True)
-    along, across = vae.ray_split(-0.03 * ray, points, centre)  # an error purely along the ray
-    np.testing.assert_allclose(along, 0.03)
-    np.testing.assert_allclose(across, 0.0, atol=1e-12)
-    side = np.cross(ray, [0.0, 0.0, 1.0])  # ... and one purely across it
-    along, across = vae.ray_split(side, points, centre)
-    np.testing.assert_allclose(along, 0.0, atol=1e-12)
-    np.testing.assert_allclose(across, np.linalg.norm(side, axis=1))
-
-
-def test_view_ray_pixels_counts_changed_pixels_of_a_real_move():
-    rows = envs.view_ray_pixels(deltas=(0.0, 0.03), n=6, log=lambda s: None)
-    for part in ("hand", "cube"):
-        assert rows[part, 0.0] == (0.0, 0.0, 1.0)  # no move, no changed pixel
-        along, across, none_along = rows[part, 0.03]
-        assert along > 0 and across > 0 and none_along < 1.0
-
-
-def test_cube_visible_share_matches_red_pixels_of_the_rgb_frame():
-    env = envs.make("pickplace")
-    rng = np.random.default_rng(3)
-    s = env.nominal_state().astype(np.float64)
-    centre = envs.camera_centre(env.camera_matrix())
-    front = s.copy()  # the hand 8 cm in front of the cube on the camera's ray through it
-    front[:3] = s[4:7] + 0.08 * (centre - s[4:7]) / np.linalg.norm(centre - s[4:7])
-    states = [s, front] + [env.sample_state(rng) for _ in range(6)]
-    share = envs.cube_visible_share(env, states)
-
-    def red(image):  # the cube is the only red part of the scene (independent of segmentation)
-        x = image.astype(int)
-        return ((x[..., 0] > 1.6 * x[..., 1]) & (x[..., 0] > 1.6 * x[..., 2]) & (x[..., 0] > 60)).sum()
-
-    for state, v in zip(states, share):
-        away = state.copy()
-        away[:3] = 10.0  # the hand out of the frame
-        np.testing.assert_allclose(v, red(env.render(state)) / red(env.render(away)), atol=0.05)
-    assert share[0] == 1.0 and share[1] < 0.8  # nothing in front of it; the hand in front
-    env.close()
-
-
 @pytest.mark.parametrize("name", envs.ENVS)
 def test_scripted_controller_solves_task(all_envs, name):
     env = all_envs[name]
@@ -418,21 +304,6 @@ def test_object_oracle_is_given_and_rewarded_on_the_object_part_only():
     with pytest.raises(ValueError, match="object, state"):
         agent.oracle_goal_index(env, "hand")
     env.close()
-    out = agent.train_oracle("pusher", 300, agent.TD3Config(start_steps=100, batch_size=32), epoch_steps=300,
-                             eval_episodes=2, goal_pool=50, log=lambda s: None)
-    assert out["agent"].goal_dim == 2 and out["agent"].pi.net[0].in_features == 4 + 2  # [state, puck goal]
-    assert out["final"]["oracle_goal"] == "object"
-
-
-@pytest.mark.parametrize("name", ["pusher", "pickplace"])
-def test_solving_the_object_task_pays_under_the_oracle_reward(name):
-    """The scripted expert (object placed, then the hand to its own goal) earns a clearly higher
-    discounted -||ag - g|| return than going straight to the hand goal: a stuck Oracle is an
-    exploration failure, not the reward's optimum."""
-    r = agent.reference_returns(name, n_goals=5)
-    assert r["scripted"]["object_distance"] < 0.01 and r["scripted"]["hand_distance"] < 0.02
-    assert r["hand_only"]["hand_distance"] < 0.01 and r["hand_only"]["object_distance"] > 0.05
-    assert r["scripted"]["discounted_return"] > r["hand_only"]["discounted_return"] + 1.0
 
 
 # ==============================================================================================
@@ -857,31 +728,6 @@ def test_unsupervised_elbo_stops_gradient_to_decoder_but_reaches_encoder(pusher_
     assert model.decoder.renderer.out.weight.grad.abs().max() > 0
 
 
-def test_refine_latent_recovers_the_latent_that_drew_the_frames(pusher_data):
-    """Frames drawn by the decoder itself from known z (and the next frames from a_t): iterative
-    inference from a perturbed start must land near those z, and leave the parameters alone."""
-    data, cam = pusher_data
-    torch.manual_seed(0)
-    model = make_p3(data, cam)
-    g = torch.Generator().manual_seed(1)
-    z_true = 0.5 * torch.randn(6, model.latent_dim, generator=g)
-    a = torch.as_tensor(data["action"][:6])
-    with torch.no_grad():
-        x, x_next = model.decoder(z_true[:, :model.dim_I], z_true[:, model.dim_I:], a, 0, True)
-    z_start = z_true + 0.15 * torch.randn(z_true.shape, generator=g)  # within a key point's reach
-    before = [p.detach().clone() for p in model.parameters()]
-    z = vae.refine_latent(model, x, x_next, a, steps=100, lr=0.02, batch_size=4, z_start=z_start)
-    err_start = (z_start - z_true)[:, :model.dim_I].norm(dim=1)
-    err = (z - z_true)[:, :model.dim_I].norm(dim=1)
-    assert (err < 0.25 * err_start).all(), (err, err_start)
-    assert all(torch.equal(p, q) for p, q in zip(model.parameters(), before))
-    assert all(p.grad is None for p in model.parameters())
-    # no steps: the start itself; by default the start is the encoder's mean
-    assert torch.equal(vae.refine_latent(model, x, steps=0, z_start=z_start), z_start)
-    with torch.no_grad():
-        assert torch.equal(vae.refine_latent(model, x, steps=0), model.encode(x))
-
-
 def test_physics_layer_has_no_trainable_parameters(pusher_data):
     data, cam = pusher_data
     model = make_p3(data, cam)
@@ -933,29 +779,25 @@ def test_keypoint_map_peaks_where_camera_matrix_projects(env_name):
     env.close()
 
 
-def test_spatial_soft_argmax_matches_numpy_mean_and_std():
+def test_spatial_soft_argmax_matches_numpy_mean():
     g = torch.Generator().manual_seed(0)
     n = 42
     coords = (torch.arange(n, dtype=torch.float32) + 0.5) / n * 2 - 1
     h = 3 * torch.randn(2, 3, n, n, generator=g)
     h[1, 0] = -50.0
-    h[1, 0, 7, 30] = 50.0  # one cell holds all the mass: row 7, column 30, no spread
-    out = vae.spatial_soft_argmax(h, coords, spread=True).numpy()  # (2, 12): [u, v, s_u, s_v] x 3
-    assert vae.spatial_soft_argmax(h, coords).shape == (2, 6)
+    h[1, 0, 7, 30] = 50.0  # one cell holds all the mass: row 7, column 30
+    out = vae.spatial_soft_argmax(h, coords).numpy()  # (2, 6): [u, v] x 3
     c = coords.numpy().astype(np.float64)
     for b in range(2):
         for k in range(3):
             p = np.exp(h[b, k].double().numpy() - h[b, k].max().item())
             p /= p.sum()
             rows, cols = np.meshgrid(c, c, indexing="ij")  # p[r, col]
-            u, v = (p * cols).sum(), (p * rows).sum()
-            s_u, s_v = np.sqrt((p * (cols - u) ** 2).sum()), np.sqrt((p * (rows - v) ** 2).sum())
-            s_u, s_v = max(s_u, 1e-3), max(s_v, 1e-3)  # the function's floor, sqrt(1e-6)
-            np.testing.assert_allclose(out[b, [k, 3 + k, 6 + k, 9 + k]], [u, v, s_u, s_v], atol=2e-4)
-    assert abs(out[1, 0] - c[30]) < 1e-5 and abs(out[1, 3] - c[7]) < 1e-5 and out[1, 6] <= 1.001e-3
-    enc = vae.ConvEncoder(3, fine=True)
+            np.testing.assert_allclose(out[b, [k, 3 + k]], [(p * cols).sum(), (p * rows).sum()], atol=2e-4)
+    assert abs(out[1, 0] - c[30]) < 1e-5 and abs(out[1, 3] - c[7]) < 1e-5
+    enc = vae.ConvEncoder(3)
     x = torch.rand(2, 3, 84, 84, generator=g)
-    assert enc(x).shape == (2, enc.feature_dim) and enc.coord_dim == 4 * 32
+    assert enc(x).shape == (2, enc.feature_dim) and enc.coord_dim == 2 * 32
 
 
 def test_decoded_images_have_shape_b_3_84_84(pusher_data):
@@ -972,13 +814,12 @@ def test_decoded_images_have_shape_b_3_84_84(pusher_data):
         assert x1.shape == (5, 3, 84, 84)
 
 
-@pytest.mark.parametrize("kind", ["beta", "cvae", "p3", "p3_fine"])
+@pytest.mark.parametrize("kind", ["beta", "cvae", "p3"])
 def test_each_vae_loss_falls_on_real_frames(pusher_data, kind):
     data, cam = pusher_data
     torch.manual_seed(0)
     model = {"beta": lambda: vae.BetaVAE(4), "cvae": lambda: vae.ConditionalVAE(4, 4),
-             "p3": lambda: make_p3(data, cam),
-             "p3_fine": lambda: make_p3(data, cam, fine_encoder=True)}[kind]()
+             "p3": lambda: make_p3(data, cam)}[kind]()
     idx = np.r_[np.flatnonzero(data["labelled"])[:16], np.flatnonzero(~data["labelled"])[:16]]
     fixed = vae.make_batch(data, idx)
     vae.fit_mean_image(model, data["image"])  # the normalisation train_vae would set, fixed first
@@ -1060,9 +901,6 @@ def test_critic_target_hand_computed():
     # Row 1 again with a smaller clip: noise 0.2*10 clipped to 0.1 -> a' = 0.8; Q1' = 4.6, Q2' = 5.2
     _, info = agent.critic_loss(b, q1, q2, pi_targ, q1_targ, q2_targ, 0.9, 0.2, 0.1, eps)
     assert info["backup"][1].item() == pytest.approx(-2 + 0.9 * 4.6, abs=1e-6)
-    # q_max = 0.5 caps row 1 only (2.5 -> 0.5); rows 0 (0.44) and 2 (the terminal, -1) are below it
-    _, info = agent.critic_loss(b, q1, q2, pi_targ, q1_targ, q2_targ, 0.9, 0.2, 0.5, eps, q_max=0.5)
-    assert torch.allclose(info["backup"], torch.tensor([0.44, 0.5, -1.0]), atol=1e-6)
 
 
 def test_time_limit_truncation_bootstraps():
@@ -1195,12 +1033,13 @@ def _eval_point(td3, goals, seed):
 
 
 def test_td3_her_learns_point_reaching_fast():
-    """TD3 + HER cuts the final distance >= 5x within 3000 env steps (seeded; its speed is
-    `python agent.py --bench`'s business, not a timed assertion on a shared machine)."""
-    cfg = agent.TD3Config(hidden=(64, 64), batch_size=128, start_steps=400, seed=0)
-    rng = agent.set_seed(0)
+    """TD3 + HER cuts the final distance >= 5x within 3000 env steps (seeded; no timed assertion
+    on a shared machine)."""
+    cfg = agent.TD3Config(hidden=(64, 64), batch_size=128, start_steps=400)
+    rng = np.random.default_rng(0)
     env = PointReach(rng)
-    td3 = agent.TD3(2, 2, 2, cfg)
+    torch.manual_seed(0)  # the networks' initialisation
+    td3 = agent.TD3(2, 2, 2, cfg, seed=0)
     buf = agent.HERBuffer(2, 2, 2, env.horizon, 10_000, PointReach.reward,
                           env_goal_sampler=lambda n, r: r.uniform(-1, 1, (n, 2)).astype(np.float32))
     eval_goals = np.random.default_rng(123).uniform(-1, 1, (30, 2)).astype(np.float32)

@@ -1,7 +1,8 @@
 """Image models of PI-RIG: the beta-VAE (RIG, Skew-Fit), the context-conditioned VAE (CC-RIG) and
 the physics-informed p3-VAE (PI-RIG), for 84x84 RGB frames.
 
-Paper: /work/shared/paper/pirig.tex, Sections 3.2-4.3.
+Paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
+Self-Supervised RL", Sections 3.2-4.3.
   Eq. (3)  L_VAE = -E_q[log p(x|z)] + beta KL(q(z|x) || p(z))      -> beta_vae_loss
   Eq. (4)  L_RIG = E||x - D(E(x))||^2 + beta KL                      -> beta_vae_loss (Gaussian, fixed sigma)
   Eq. (5)  E[x] = f_E(F[f_I^theta(z_I), z_E])                        -> P3Decoder.forward
@@ -12,28 +13,24 @@ Paper: /work/shared/paper/pirig.tex, Sections 3.2-4.3.
   Eq. (10) L_Enhanced = alpha L + (1-alpha) U + lambda L_c           -> p3vae_objective
   Alg. 1 l.7 physics loss P_tau(z_I)                                 -> physics_loss
   (Skew-Fit) importance-sampled log p^(x)                            -> skew_log_p
-  (readout) z by Adam on log p(x, z) from the encoder's mean         -> refine_latent
 
-Interpretation (shared/DESIGN.md, "The p3-VAE"): z_I is the physical state one frame shows, in
-normalised units; f_I^theta is a trainable affine map (initialised to the identity) followed by
-de-normalisation; F is the classical RK4 rollout of the task ODE from physics.py (k = 0 reconstructs
-x_t, k = 1 predicts x_{t+1} from a_t); the non-trainable physics layer is forward kinematics + the
-env's 3x4 camera matrix + differentiable Gaussian key-point maps; a trainable renderer conditioned on
-z_E paints the RGB frame from those maps (a documented deviation: a fixed layer alone cannot paint).
+Interpretation: z_I is the physical state one frame shows, in normalised units; f_I^theta is a
+trainable affine map (initialised to the identity) followed by de-normalisation; F is the classical
+RK4 rollout of the task ODE, physics.TaskModel.rollout (k = 0 reconstructs x_t, k = 1 predicts
+x_{t+1} from a_t); the non-trainable physics layer is forward kinematics + the env's 3x4 camera
+matrix + differentiable Gaussian key-point maps; a trainable renderer conditioned on z_E paints the
+RGB frame from those maps (a deviation from the paper: a fixed layer alone cannot paint).
 
-References (ideas and numbers only, no code copied):
-  Kingma & Welling 2014, Auto-Encoding Variational Bayes (reparameterisation, closed-form KL).
-  Higgins et al. 2017, beta-VAE.
-  Nair et al. 2018, Visual RL with Imagined Goals (RIG); rlkit's RIG pusher example
-    (examples/rig/pusher/rig.py) trains its ConvVAE with representation_size=4, beta=10/128.
-  Pong et al. 2020, Skew-Fit (p^(x) by importance sampling, weights p^(x)^alpha, alpha=-1).
-  Nair et al. 2020, Contextual Imagined Goals (CC-RIG): the CC-VAE, encoder q(z|x, x0), context
-    encoder c(x0), decoder p(x|z, c(x0)), and a context reconstruction term so c(x0) keeps x0.
-  Thoreau et al. 2022, p3VAE (semi-supervised L/U/L_c, stop-gradient of U on the decoder).
-  Jakab et al. 2018 (Gaussian key-point heat maps as a rendering bottleneck).
-  Finn et al. 2016, Deep Spatial Autoencoders (spatial soft-argmax key points in the encoder).
-  Shi et al. 2016, sub-pixel convolution (pixel_shuffle) for the renderer's output.
-  Kim et al. 2018, Semi-Amortized VAEs (refining the encoder's latent by gradient steps on the ELBO).
+References (ideas and numbers only, no code copied): Kingma & Welling 2014, Auto-Encoding
+  Variational Bayes (reparameterisation, closed-form KL); Higgins et al. 2017, beta-VAE; Nair et al.
+  2018, Visual RL with Imagined Goals (RIG), whose rlkit pusher example (examples/rig/pusher/rig.py)
+  trains its ConvVAE with representation_size=4, beta=10/128; Pong et al. 2020, Skew-Fit (p^(x) by
+  importance sampling, weights p^(x)^alpha, alpha=-1); Nair et al. 2020, Contextual Imagined Goals
+  (CC-RIG: encoder q(z|x, x0), context encoder c(x0), decoder p(x|z, c(x0)), and a context
+  reconstruction term so c(x0) keeps x0); Thoreau et al. 2022, p3VAE (semi-supervised L/U/L_c,
+  stop-gradient of U on the decoder); Jakab et al. 2018 (Gaussian key-point heat maps as a rendering
+  bottleneck); Finn et al. 2016, Deep Spatial Autoencoders (spatial soft-argmax key points); Shi et
+  al. 2016, sub-pixel convolution (pixel_shuffle) for the renderer's output.
 """
 from __future__ import annotations
 
@@ -42,7 +39,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -55,24 +52,15 @@ import physics as physics_module
 IMAGE_SIZE = 84
 LOG_2PI = math.log(2.0 * math.pi)
 
-# Decoder noise of the Gaussian likelihood p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]. With
-# sigma = 0.1 one pixel-channel error of 0.1 costs 0.5 nat, so a puck moved by one pixel (~30 pixel
-# values changing by ~0.5) costs ~400 nats: far above the few nats the KL charges per latent, which
-# keeps small objects in the code (a Bernoulli likelihood as in rlkit behaves like sigma ~ 0.3-0.5).
+# Decoder noise of the Gaussian likelihood p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]: a puck
+# moved by one pixel (~30 pixel values changing by ~0.5) costs ~400 nats, far above the few nats
+# the KL charges per latent, which keeps small objects in the code.
 SIGMA_X = 0.1
-# beta of Eq. (3)/(4). rlkit's RIG pusher example uses beta = 10/128 with a Bernoulli
-# log-likelihood summed over pixels and representation_size = 4 (Nair et al. 2018 code). We keep
-# the summed likelihood and latent size 4 but use the plain ELBO, beta = 1: relative to the KL our
-# sigma = 0.1 Gaussian already weighs the pixels ~10x more than their Bernoulli does (its
-# curvature 1/(p(1-p)) is that of a Gaussian with sigma = sqrt(p(1-p)) ~ 0.3), so beta = 1 here is
-# roughly their 10/128 in effect. (Not tuned further: no beta sweep was run.)
+# beta of Eqs. (3)-(4). rlkit's RIG pusher example uses beta = 10/128 with a Bernoulli likelihood
+# summed over pixels; relative to the KL our sigma = 0.1 Gaussian weighs the pixels ~10x more (a
+# Bernoulli's curvature 1/(p(1-p)) is a Gaussian's with sigma = sqrt(p(1-p)) ~ 0.3), so the plain
+# ELBO, beta = 1, is roughly their 10/128 in effect.
 BETA = 1.0
-
-
-def seed_everything(seed: int) -> None:
-    """One seeding function for numpy and torch (STYLE.md item 7)."""
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 def as_image_tensor(x) -> torch.Tensor:
@@ -81,8 +69,7 @@ def as_image_tensor(x) -> torch.Tensor:
         x = torch.from_numpy(np.ascontiguousarray(x))
     if x.dim() == 3:
         x = x.unsqueeze(0)
-    if x.dtype == torch.uint8:
-        # (B, 84, 84, 3) uint8 -> (B, 3, 84, 84) float32 in [0, 1]
+    if x.dtype == torch.uint8:  # (B, 84, 84, 3) uint8 -> (B, 3, 84, 84) float32 in [0, 1]
         return x.permute(0, 3, 1, 2).float().div_(255.0)
     x = x.float()
     if x.shape[-1] == 3 and x.shape[1] != 3:
@@ -90,14 +77,7 @@ def as_image_tensor(x) -> torch.Tensor:
     return x
 
 
-def to_uint8_image(x: torch.Tensor) -> np.ndarray:
-    """(B,3,84,84) float in [0,1] -> (B,84,84,3) uint8 numpy, for PNGs and the replay buffer."""
-    return (x.detach().clamp(0, 1).permute(0, 2, 3, 1) * 255.0 + 0.5).to(torch.uint8).numpy()
-
-
-# ---------------------------------------------------------------------------------------------
-# Conv encoder / decoder for 84x84 RGB
-# ---------------------------------------------------------------------------------------------
+# --- Conv encoder / decoder for 84x84 RGB ----------------------------------------------------
 def _convs(widths, strides):
     """3x3 convs (padding 1) from widths[i] to widths[i + 1] channels with stride strides[i],
     ReLU between them (none after the last)."""
@@ -108,63 +88,42 @@ def _convs(widths, strides):
 
 
 class ConvEncoder(nn.Module):
-    """E(x): stride-2 convs 16-32 (84 -> 42 -> 21), a conv at 21x21 giving C feature maps, then two
-    paths: a spatial soft-argmax (Finn et al. 2016, deep spatial autoencoders) turning each map into
-    the expected image position (u, v) of its activation, and a global path (convs 32-64 to 6x6, a
-    linear layer). Output: [2C soft-argmax coordinates, feature_dim global features].
-    fine=True (issue 3, for pick-and-place's depth along the view ray; off by default, so every
-    published result keeps its encoder): four convs to C maps at 42x42, and each map's spread too,
-    output [4C, feature_dim]; a p3-VAE trains ~1.4x slower with it (36 against 49 images/s).
+    """E(x): stride-2 convs 16-32 (84 -> 42 -> 21), a conv at 21x21 giving C feature maps, then a
+    spatial soft-argmax (Finn et al. 2016) turning each map into the expected image position (u, v)
+    of its activation, and a global path (convs 32-64 to 6x6, a linear layer). Output: [2C soft-argmax
+    coordinates, feature_dim global features]. Why the soft-argmax: a flatten + linear head memorises
+    the training frames' positions; the soft-argmax reads each position off its map."""
 
-    Why the soft-argmax: a plain flatten + linear head memorised positions (measured on 400
-    labelled pusher frames, 60 s: 2.5-3 cm held-out error), the soft-argmax path reached ~2 mm.
-    """
-
-    def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32,
-                 fine: bool = False):
+    def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32):
         super().__init__()
-        self.fine = fine
-        C = keypoints
-        if not fine:  # (B, 3, 84, 84) -> 16 x 42x42 -> 32 x 21x21 -> C maps at 21x21
-            self.conv = _convs([in_channels, 16, 32, C], strides=[2, 2, 1])
-            glob = _convs([C, 32, 64], strides=[2, 2])  # -> 32 x 11x11 -> 64 x 6x6
-        else:  # issue 3's finer variant: 16 x 42x42 -> 32 -> 32 -> C maps, all at 42x42
-            self.conv = _convs([in_channels, 16, 32, 32, C], strides=[2, 1, 1, 1])
-            glob = _convs([C, 32, 32, 64], strides=[2, 2, 2])  # -> 21x21 -> 11x11 -> 64 x 6x6
+        C, n = keypoints, 21
+        self.conv = _convs([in_channels, 16, 32, C], strides=[2, 2, 1])  # 84 -> 42 -> 21 -> C maps at 21
+        glob = _convs([C, 32, 64], strides=[2, 2])  # -> 32 x 11x11 -> 64 x 6x6
         self.glob = nn.Sequential(nn.ReLU(), *glob, nn.ReLU())
         self.fc = nn.Linear(64 * 6 * 6, feature_dim)
-        n = 42 if fine else 21
         self.register_buffer("coords", (torch.arange(n, dtype=torch.float32) + 0.5) / n * 2 - 1)
         # The data's mean frame, subtracted at the input (set by fit_mean_image before training)
         self.register_buffer("mean_image", torch.full((in_channels, IMAGE_SIZE, IMAGE_SIZE), 0.5))
         self.register_buffer("mean_fitted", torch.tensor(False))
-        # the first coord_dim features are the soft-argmax (u, v), and for fine=True each map's
-        # spread (std of u and of v): a part's apparent size, i.e. its depth along the view ray
-        self.coord_dim = (4 if fine else 2) * keypoints
+        self.coord_dim = 2 * keypoints  # the first coord_dim features are the soft-argmax (u, v)
         self.feature_dim = self.coord_dim + feature_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.conv(x - self.mean_image)  # only what differs from the mean frame; (B, C, n, n)
-        points = spatial_soft_argmax(h, self.coords, spread=self.fine)  # (B, 2C) or (B, 4C)
+        points = spatial_soft_argmax(h, self.coords)  # (B, 2C)
         g = self.glob(h).flatten(1)  # (B, 64, 6, 6) -> (B, 2304)
-        # ELU, not ReLU: with ReLU the whole fc layer died early on these near-constant frames
+        # ELU, not ReLU: with ReLU the whole fc layer dies early on these near-constant frames
         return torch.cat([points, F_nn.elu(self.fc(g))], 1)  # (B, coord_dim + feature_dim)
 
 
-def spatial_soft_argmax(h, coords, spread: bool = False):
-    """Each (n, n) map of h (B, C, n, n) as a distribution p = softmax over its cells -> its
-    expected column u and row v in the units of coords (n cell centres), [u, v] (B, 2C) (Finn et
-    al. 2016); spread=True appends each map's standard deviation along columns and along rows,
-    sqrt(E[u^2] - E[u]^2) (kept off 0 for a finite gradient), [u, v, s_u, s_v] (B, 4C)."""
+def spatial_soft_argmax(h, coords):
+    """Each (n, n) map of h (B, C, n, n) as a distribution p = softmax over its cells -> its expected
+    column u and row v in the units of coords (n cell centres), [u, v] (B, 2C) (Finn et al. 2016)."""
     B, C, H, W = h.shape
     p = F_nn.softmax(h.flatten(2), -1).view(B, C, H, W)  # (B, C, n*n) -> (B, C, n, n)
     p_u, p_v = p.sum(2), p.sum(3)  # (B, C, n) marginals over columns and over rows
     u, v = (p_u * coords).sum(-1), (p_v * coords).sum(-1)  # (B, C) each
-    if not spread:
-        return torch.cat([u, v], 1)
-    s_u = ((p_u * coords ** 2).sum(-1) - u ** 2).clamp_min(1e-6).sqrt()
-    s_v = ((p_v * coords ** 2).sum(-1) - v ** 2).clamp_min(1e-6).sqrt()
-    return torch.cat([u, v, s_u, s_v], 1)
+    return torch.cat([u, v], 1)
 
 
 class ConvDecoder(nn.Module):
@@ -184,11 +143,8 @@ class ConvDecoder(nn.Module):
         )
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        """Unbounded mean of p(x|z), (B, 3, 84, 84); decode() clamps it to [0, 1] for pictures.
-
-        No sigmoid: a saturated sigmoid on the white table has ~zero gradient. The net paints the
-        difference from the data's mean frame (fit_mean_image), i.e. only the moving parts.
-        """
+        """Unbounded mean of p(x|z), (B, 3, 84, 84); no sigmoid (a saturated sigmoid on the white
+        table has ~zero gradient). The net paints the difference from the data's mean frame."""
         h = self.fc(z).view(-1, 64, 6, 6)  # (B, in_dim) -> (B, 64, 6, 6)
         return self.deconv(h) + self.mean_image  # (B, 3, 84, 84)
 
@@ -209,7 +165,7 @@ class GaussianHead(nn.Module):
 def fit_mean_image(model, images, max_frames: int = 2000):
     """Set the mean frame of every ConvEncoder/ConvDecoder of `model` not fitted yet (once: a model
     retrained online keeps its normalisation). Why: the objects cover < 1% of an 84x84 frame, so at
-    init every frame got nearly the same code and the beta-VAE (even at beta = 0) settled on the
+    init every frame gets nearly the same code and a beta-VAE (even at beta = 0) settles on the
     empty table for minutes; relative to the mean frame the moving parts are the whole signal."""
     n = len(images)
     idx = np.linspace(0, n - 1, min(n, max_frames)).astype(int)
@@ -227,29 +183,21 @@ def reparameterize(mu, logvar, generator=None):
     return mu + torch.exp(0.5 * logvar) * eps
 
 
-# ---------------------------------------------------------------------------------------------
-# Loss terms shared by every VAE
-# ---------------------------------------------------------------------------------------------
+# --- Loss terms shared by every VAE ----------------------------------------------------------
 def reconstruction_log_lik(x, x_hat, sigma: float = SIGMA_X):
     """log p(x|z) of Eqs. (3), (8), (9): Gaussian N(x; x_hat, sigma^2 I) summed over pixels -> (B,).
-
     With a fixed sigma this is Eq. (4)'s squared error up to the factor 1/(2 sigma^2) and a constant;
-    the constant is kept so skew_log_p returns a real log density.
-    """
+    the constant is kept so skew_log_p returns a real log density."""
     D = x[0].numel()
     sq = (x - x_hat).pow(2).flatten(1).sum(1)  # (B, 3*84*84) -> (B,)
     return -0.5 * sq / sigma ** 2 - D * (math.log(sigma) + 0.5 * LOG_2PI)
 
 
 def gaussian_kl(mu, logvar, mu_p=None, logvar_p=None):
-    """Closed-form KL(N(mu, e^logvar) || N(mu_p, e^logvar_p)) summed over the last dim -> (B,).
-
-    The KL term of Eqs. (3), (4), (8), (9); the prior defaults to p(z) = N(0, I).
-    """
-    if mu_p is None:
-        mu_p = torch.zeros_like(mu)
-    if logvar_p is None:
-        logvar_p = torch.zeros_like(logvar)
+    """Closed-form KL(N(mu, e^logvar) || N(mu_p, e^logvar_p)) summed over the last dim -> (B,): the
+    KL term of Eqs. (3), (4), (8), (9); the prior defaults to p(z) = N(0, I)."""
+    mu_p = torch.zeros_like(mu) if mu_p is None else mu_p
+    logvar_p = torch.zeros_like(logvar) if logvar_p is None else logvar_p
     kl = 0.5 * (logvar_p - logvar + (logvar.exp() + (mu - mu_p).pow(2)) / logvar_p.exp() - 1.0)
     return kl.sum(-1)
 
@@ -269,10 +217,22 @@ def beta_vae_loss(log_lik, kl, beta: float = BETA):
     return (-log_lik + beta * kl).mean()
 
 
-# ---------------------------------------------------------------------------------------------
-# beta-VAE (RIG, Skew-Fit)
-# ---------------------------------------------------------------------------------------------
-class BetaVAE(nn.Module):
+class ImageVAE(nn.Module):
+    """What every model here offers: encode(x) = the mean of q(z|x) (encode_dist), decode(z) = the
+    mean of p(x|z) (decode_mean) clamped to [0, 1], and prior samples z ~ N(0, I)."""
+
+    def encode(self, x, *context):
+        return self.encode_dist(x, *context)[0]
+
+    def decode(self, z, *args, **kwargs):
+        return self.decode_mean(z, *args, **kwargs).clamp(0.0, 1.0)  # (B, 3, 84, 84) in [0, 1]
+
+    def sample_prior(self, n: int, generator=None):
+        return torch.randn(n, self.latent_dim, generator=generator)
+
+
+# --- beta-VAE (RIG, Skew-Fit) -----------------------------------------------------------------
+class BetaVAE(ImageVAE):
     """beta-VAE, Eqs. (3)-(4): q(z|x) = N(mu(x), sigma(x)^2), p(z) = N(0, I), Gaussian p(x|z)."""
 
     def __init__(self, latent_dim: int = 4, beta: float = BETA, sigma_x: float = SIGMA_X):
@@ -285,17 +245,8 @@ class BetaVAE(nn.Module):
     def encode_dist(self, x):
         return self.head(self.encoder(as_image_tensor(x)))
 
-    def encode(self, x):
-        return self.encode_dist(x)[0]
-
     def decode_mean(self, z):
         return self.decoder(z)  # unbounded mean of p(x|z), used by the likelihood
-
-    def decode(self, z):
-        return self.decoder(z).clamp(0.0, 1.0)  # (B, 3, 84, 84) image in [0, 1]
-
-    def sample_prior(self, n: int, generator=None):
-        return torch.randn(n, self.latent_dim, generator=generator)
 
     def loss(self, batch):
         x = as_image_tensor(batch["image"])
@@ -307,26 +258,21 @@ class BetaVAE(nn.Module):
         return loss, {"loss": loss.item(), "log_lik": log_lik.mean().item(), "kl": kl.mean().item()}
 
 
-# ---------------------------------------------------------------------------------------------
-# Context-conditioned VAE (CC-RIG, Nair et al. 2020)
-# ---------------------------------------------------------------------------------------------
+# --- Context-conditioned VAE (CC-RIG, Nair et al. 2020) ---------------------------------------
 def conditional_elbo_loss(log_lik_x, kl_z, log_lik_x0, kl_c, beta: float = BETA):
     """CC-VAE loss (Nair et al. 2020): the CVAE ELBO of x given the context c(x0), plus a VAE term
     reconstructing x0 from c alone so that the context code keeps the information of x0:
-    -[log p(x|z,c) - beta KL(q(z|x,x0)||p(z))] - [log p(x0|c) - beta KL(q(c|x0)||p(c))], Eq. (3) twice.
-    """
+    -[log p(x|z,c) - beta KL(q(z|x,x0)||p(z))] - [log p(x0|c) - beta KL(q(c|x0)||p(c))], Eq. (3) twice."""
     return (-log_lik_x + beta * kl_z - log_lik_x0 + beta * kl_c).mean()
 
 
-class ConditionalVAE(nn.Module):
+class ConditionalVAE(ImageVAE):
     """CC-VAE: encoder q(z|x, x0) sees x and x0 stacked as 6 channels; context encoder q(c|x0);
-    decoder p(x|z, c); context decoder p(x0|c). Latent for RL = [z, c(x0)] with c(x0) = mean of q(c|x0).
-    """
+    decoder p(x|z, c); context decoder p(x0|c). Latent for RL = [z, c(x0)] with c(x0) = mean of q(c|x0)."""
 
     def __init__(self, z_dim: int = 4, context_dim: int = 4, beta: float = BETA, sigma_x: float = SIGMA_X):
         super().__init__()
-        self.z_dim, self.context_dim = z_dim, context_dim
-        self.latent_dim = z_dim + context_dim
+        self.z_dim, self.context_dim, self.latent_dim = z_dim, context_dim, z_dim + context_dim
         self.beta, self.sigma_x = beta, sigma_x
         self.encoder = ConvEncoder(6)
         self.head = GaussianHead(self.encoder.feature_dim, z_dim)
@@ -346,14 +292,8 @@ class ConditionalVAE(nn.Module):
         mu_c, logvar_c = self.context_dist(x0)
         return torch.cat([mu_z, mu_c], 1), torch.cat([logvar_z, logvar_c], 1)  # (B, latent_dim)
 
-    def encode(self, x, x0=None):
-        return self.encode_dist(x, x0)[0]
-
     def decode_mean(self, latent):
         return self.decoder(latent)
-
-    def decode(self, latent):
-        return self.decoder(latent).clamp(0.0, 1.0)
 
     def sample_prior(self, x0, n=None, generator=None):
         """One latent [z ~ N(0, I), c(x0)] per context frame; n > 1 with a single x0 repeats it."""
@@ -372,21 +312,16 @@ class ConditionalVAE(nn.Module):
         log_lik_x0 = reconstruction_log_lik(x0, self.context_decoder(c), self.sigma_x)
         kl_z, kl_c = gaussian_kl(mu_z, logvar_z), gaussian_kl(mu_c, logvar_c)
         loss = conditional_elbo_loss(log_lik_x, kl_z, log_lik_x0, kl_c, self.beta)
-        return loss, {"loss": loss.item(), "log_lik": log_lik_x.mean().item(),
-                      "log_lik_x0": log_lik_x0.mean().item(), "kl_z": kl_z.mean().item(),
-                      "kl_c": kl_c.mean().item()}
+        return loss, {"loss": loss.item(), "log_lik": log_lik_x.mean().item(), "log_lik_x0": log_lik_x0.mean().item(),
+                      "kl_z": kl_z.mean().item(), "kl_c": kl_c.mean().item()}
 
 
-# ---------------------------------------------------------------------------------------------
-# Skew-Fit density estimate
-# ---------------------------------------------------------------------------------------------
+# --- Skew-Fit density estimate ----------------------------------------------------------------
 @torch.no_grad()
 def skew_log_p(model, x, K: int = 10, generator=None):
-    """Importance-sampled log p^(x) (Skew-Fit, Pong et al. 2020) -> (B,):
-
-    log p^(x) = logmeanexp_k [log p(x|z_k) + log p(z_k) - log q(z_k|x)],  z_k ~ q(z|x), k = 1..K.
-    Works for every model here (ConditionalVAE: the frame is its own context).
-    """
+    """Importance-sampled log p^(x) (Skew-Fit, Pong et al. 2020) -> (B,), for every model here
+    (ConditionalVAE: the frame is its own context):
+    log p^(x) = logmeanexp_k [log p(x|z_k) + log p(z_k) - log q(z_k|x)],  z_k ~ q(z|x), k = 1..K."""
     x = as_image_tensor(x)
     mu, logvar = model.encode_dist(x)
     terms = []
@@ -397,9 +332,7 @@ def skew_log_p(model, x, K: int = 10, generator=None):
     return torch.logsumexp(torch.stack(terms, 0), 0) - math.log(K)  # (K, B) -> (B,)
 
 
-# ---------------------------------------------------------------------------------------------
-# p3-VAE (PI-RIG): decoder f_I^theta -> RK4 rollout F -> fixed physics layer -> renderer(z_E)
-# ---------------------------------------------------------------------------------------------
+# --- p3-VAE (PI-RIG): decoder f_I^theta -> RK4 rollout F -> fixed physics layer -> renderer(z_E)
 class AffineState(nn.Module):
     """f_I^theta: z_I (normalised) -> y = state_mean + state_std * (A z_I + b), A = I, b = 0 at init."""
 
@@ -428,30 +361,20 @@ SKELETON = {"reacher": (("base", "elbow"), ("elbow", "tip")), "pusher": (),
 
 
 class PhysicsLayer(nn.Module):
-    """The non-trainable f_E of Eq. (5): forward kinematics -> camera projection -> Gaussian maps.
-
+    """The non-trainable f_E of Eq. (5): forward kinematics -> camera projection -> Gaussian maps:
     pixel = (u/w, v/w) with [u, v, w]^T = P [x, y, z, 1]^T, u the column and v the row, origin at the
     image's top-left corner, so pixel (r, c) has its centre at (c + 0.5, r + 0.5). One map per key
     point, exp(-d^2 / (2 sigma_px^2)) with peak 1, then one per SKELETON link (d = distance to the
-    projected segment). Everything is a buffer or a constant: no trainable parameters.
-    shadow_keypoint=True (pickplace frames with envs' hand_shadow disc) adds the disc's centre,
-    physics.hand_shadow_point, as one more key point: where the frame draws the hand's shadow.
-    """
+    projected segment). Everything is a buffer or a constant: no trainable parameters."""
 
-    def __init__(self, physics, camera_matrix, sigma_px: float = 1.5, size: int = IMAGE_SIZE,
-                 skeleton=None, shadow_keypoint: bool = False):
+    def __init__(self, physics, camera_matrix, sigma_px: float = 1.5, size: int = IMAGE_SIZE):
         super().__init__()
         object.__setattr__(self, "physics", physics)  # not a submodule: nothing of it can be trained
         self.sigma_px, self.size = sigma_px, size
         self.register_buffer("P", torch.as_tensor(np.asarray(camera_matrix), dtype=torch.float32))
         self.register_buffer("grid", torch.arange(size, dtype=torch.float32) + 0.5)  # pixel centres
-        if shadow_keypoint and not hasattr(physics, "hand_shadow_point"):
-            raise ValueError(f"shadow_keypoint: only pickplace draws a hand shadow, not {physics.name}")
-        self.shadow_keypoint = shadow_keypoint
-        names = list(physics.keypoint_names) + (["hand_shadow"] if shadow_keypoint else [])
-        self.keypoint_names = names
-        skeleton = SKELETON.get(physics.name, ()) if skeleton is None else skeleton
-        self.links = [(names.index(a), names.index(b)) for a, b in skeleton]
+        self.keypoint_names = names = list(physics.keypoint_names)
+        self.links = [(names.index(a), names.index(b)) for a, b in SKELETON.get(physics.name, ())]
         self.num_keypoints = len(names)
         self.num_maps = len(names) + len(self.links)
 
@@ -480,10 +403,7 @@ class PhysicsLayer(nn.Module):
         return torch.exp(-d2 / (2.0 * self.sigma_px ** 2))
 
     def forward(self, y_ode):
-        points = self.physics.forward_kinematics(y_ode)  # (B, K, 3)
-        if self.shadow_keypoint:
-            points = torch.cat([points, self.physics.hand_shadow_point(y_ode)[:, None]], 1)
-        pixels = self.project(points)  # (B, K, 3) world -> (B, K, 2)
+        pixels = self.project(self.physics.forward_kinematics(y_ode))  # (B, K, 3) world -> (B, K, 2)
         maps = self.keypoint_maps(pixels)
         if self.links:
             maps = torch.cat([maps, self.link_maps(pixels)], 1)  # (B, K + L, H, W)
@@ -491,13 +411,11 @@ class PhysicsLayer(nn.Module):
 
 
 class Renderer(nn.Module):
-    """Trainable painter: [key-point maps (K), z_E broadcast (dim_E)] -> RGB (B, 3, 84, 84).
-
-    Sub-pixel layout (Shi et al. 2016) so a CPU can afford it: the 84x84 maps are folded losslessly
+    """Trainable painter: [key-point maps (K), z_E broadcast (dim_E)] -> RGB (B, 3, 84, 84), in a
+    sub-pixel layout (Shi et al. 2016) so a CPU can afford it: the 84x84 maps are folded losslessly
     into 4K channels at 42x42 (pixel_unshuffle), a small U-Net works at 42 and 21 (receptive field
     ~ +-16 px at 84, enough to paint each part at its size around its key point), and 12 output
-    channels at 42x42 unfold into the 3 x 84 x 84 image (pixel_shuffle). ~13 M multiply-adds a frame.
-    """
+    channels at 42x42 unfold into the 3 x 84 x 84 image (pixel_shuffle). ~13 M multiply-adds a frame."""
 
     def __init__(self, num_maps: int, dim_E: int, width: int = 16):
         super().__init__()
@@ -507,13 +425,13 @@ class Renderer(nn.Module):
         self.mid = nn.Conv2d(32, 32, 3, 1, 2, dilation=2)  # (B, 32, 21, 21)
         self.up = nn.ConvTranspose2d(32, width, 4, 2, 1)   # (B, 16, 42, 42)
         self.out = nn.Conv2d(2 * width, 12, 1)             # (B, 12, 42, 42)
-        # The static scene (table, walls, fixed arm base), in the same folded layout: a conv net
-        # has no idea where the table edges are (it is translation-equivariant), a learned
-        # background does. Objects are then painted as residuals around their key points.
+        # The static scene (table, walls, fixed arm base) in the same folded layout: a conv net is
+        # translation-equivariant and cannot know where the table edges are, a learned background
+        # can. Objects are then painted as residuals around their key points.
         self.background = nn.Parameter(torch.zeros(1, 12, 42, 42))
-        # z_E enters with zero weights: it is then used only if it explains something the key
-        # points do not (nothing, in these fixed-appearance scenes), so q(z_E|x) can stay at the
-        # prior and prior samples are not tinted by out-of-distribution z_E (observed otherwise).
+        # z_E enters with zero weights: it is then used only if it explains something the key points
+        # do not (nothing, in these fixed-appearance scenes), so q(z_E|x) can stay at the prior and
+        # prior samples are not tinted by an out-of-distribution z_E.
         with torch.no_grad():
             self.down1.weight[:, 4 * num_maps:].zero_()
 
@@ -531,81 +449,64 @@ class Renderer(nn.Module):
 
 
 class P3Decoder(nn.Module):
-    """Eq. (5): E[x] = f_E(F[f_I^theta(z_I), z_E]) with k RK4 control steps of F under action a."""
+    """Eq. (5): E[x] = f_E(F[f_I^theta(z_I), z_E]), F = physics.rollout: k RK4 control steps from
+    to_ode(y) under the action (B, A) held, or one per step (k, B, A)."""
 
-    def __init__(self, physics, camera_matrix, state_mean, state_std, dim_E, sigma_px,
-                 shadow_keypoint=False):
+    def __init__(self, physics, camera_matrix, state_mean, state_std, dim_E, sigma_px):
         super().__init__()
         object.__setattr__(self, "physics", physics)
         self.f_I_theta = AffineState(state_mean, state_std)
-        self.physics_layer = PhysicsLayer(physics, camera_matrix, sigma_px, shadow_keypoint=shadow_keypoint)
+        self.physics_layer = PhysicsLayer(physics, camera_matrix, sigma_px)
         self.renderer = Renderer(self.physics_layer.num_maps, dim_E)
-
-    def rollout(self, y, action=None, k: int = 0):
-        """F: physical state -> ODE state -> k RK4 control steps (a held constant) -> ODE state."""
-        y_ode = self.physics.to_ode(y)
-        for _ in range(k):
-            y_ode = self.physics.step(y_ode, action)
-        return y_ode
 
     def forward(self, z_I, z_E, action=None, k: int = 0, with_next: bool = False):
         """Image after k control steps; with_next=True returns (x_hat_t, x_hat_t+1) from one
         batched renderer call (k = 0 and k = 1), which is how the ELBOs use it."""
         y = self.f_I_theta(z_I)
         if not with_next:
-            return self.renderer(self.physics_layer(self.rollout(y, action, k)), z_E)
-        y_ode = self.rollout(y)
-        y_both = torch.cat([y_ode, self.physics.step(y_ode, action)], 0)  # (2B, ode_dim)
+            return self.renderer(self.physics_layer(self.physics.rollout(y, action, k)), z_E)
+        y_ode = self.physics.rollout(y, action, 0)
+        y_both = torch.cat([y_ode, self.physics.step(y_ode, action)], 0)  # (2B, ode_dim): k = 0 and k = 1
         x_both = self.renderer(self.physics_layer(y_both), torch.cat([z_E, z_E], 0))  # (2B, 3, 84, 84)
         return x_both.chunk(2, 0)
 
 
-class P3VAE(nn.Module):
-    """Enhanced p3-VAE, Eqs. (5)-(10) and Algorithm 1.
-
-    Latent z = [z_I, z_E]: z_I (dim_I = physics.state_dim) is the frame's physical state in
-    normalised units, z_E (dim_E) the appearance rest. Encoder: shared conv E, head f_I -> (mu_I,
-    logvar_I) (Eq. 6), head f_E([E(x), mu_I]) -> (mu_E, logvar_E) (Eq. 7). Decoder: P3Decoder (Eq. 5).
-    Weights alpha, lam, w_constraint, w_ode, w_next: see p3vae_objective. beta_E multiplies the
-    KL of z_E in L and U (1 = Eqs. 8-9 exactly; 30 was tried against the tinted prior samples
-    that an out-of-distribution z_E gives, and did not remove them). train_vae draws
-    labelled_share of each batch from the labelled frames. fine_encoder: ConvEncoder(fine=True).
-    shadow_keypoint: the physics layer also draws the hand's shadow point (PhysicsLayer; issue 3).
-    """
+class P3VAE(ImageVAE):
+    """Enhanced p3-VAE, Eqs. (5)-(10) and Algorithm 1. Latent z = [z_I, z_E]: z_I (dim_I =
+    physics.state_dim) is the frame's physical state in normalised units, z_E (dim_E) the appearance
+    rest. Encoder: shared conv E, head f_I -> (mu_I, logvar_I) (Eq. 6), head f_E([E(x), mu_I]) ->
+    (mu_E, logvar_E) (Eq. 7). Decoder: P3Decoder (Eq. 5). Weights alpha, lam, w_constraint, w_ode,
+    w_next: see p3vae_objective. train_vae draws labelled_share of each batch from the labelled frames."""
 
     def __init__(self, env_name, camera_matrix, state_mean, state_std, dim_E: int = 4,
                  sigma_px: float = 1.5, sigma_x: float = SIGMA_X, alpha: float = 0.5,
                  lam: float = 1e4, w_constraint: float = 10.0, w_ode: float = 10.0,
-                 w_next: float = 1.0, labelled_share: float = 0.5, beta_E: float = 1.0,
-                 fine_encoder: bool = False, shadow_keypoint: bool = False):
+                 w_next: float = 1.0, labelled_share: float = 0.5):
         super().__init__()
         physics = physics_module.PHYSICS[env_name]
         object.__setattr__(self, "physics", physics)  # shared task model, not a trainable submodule
         self.env_name = env_name
         self.dim_I, self.dim_E = physics.state_dim, dim_E
         self.latent_dim = self.dim_I + dim_E
-        self.sigma_x, self.beta_E = sigma_x, beta_E
-        self.alpha, self.lam = alpha, lam
+        self.sigma_x, self.alpha, self.lam = sigma_x, alpha, lam
         self.w_constraint, self.w_ode, self.w_next = w_constraint, w_ode, w_next
-        self.labelled_share = labelled_share  # train_vae draws this share of each batch from labels
-        self.encoder = ConvEncoder(3, fine=fine_encoder)
+        self.labelled_share = labelled_share
+        self.encoder = ConvEncoder(3)
         feat, n_coord = self.encoder.feature_dim, self.encoder.coord_dim
-        # f_I reads only E's soft-argmax key points: with the global features too, it memorised the
-        # labelled frames and read held-out frames 7 cm off; f_E reads all of E(x) and mu_I.
-        # an MLP, not a linear map: joint angles are non-linear (atan2) in key-point positions
+        # f_I reads only E's soft-argmax key points (with the global features too it memorises the
+        # labelled frames); f_E reads all of E(x) and mu_I. An MLP, not a linear map: joint angles
+        # are non-linear (atan2) in key-point positions.
         self.f_I_body = nn.Sequential(nn.Linear(n_coord, 128), nn.ELU())
         self.f_I = GaussianHead(128, self.dim_I)
         # Start q(z_I|x) narrow (sigma 0.05 std): a small part drawn more than its own size away
         # costs the same whatever the distance, so from a wide start (KL pulls sigma to 1 while the
-        # renderer is still blank) the likelihood has no gradient to narrow it again (observed:
-        # sigma_I stuck at ~1, i.e. ~15 cm, and the constraint loss on those samples kept rising).
+        # renderer is still blank) the likelihood has no gradient to narrow it again.
         with torch.no_grad():
             self.f_I.logvar.weight.mul_(0.1)
             self.f_I.logvar.bias.fill_(2.0 * math.log(0.05))
         self.f_E = nn.Sequential(nn.Linear(feat + self.dim_I, 128), nn.ReLU())
         self.f_E_head = GaussianHead(128, dim_E)
-        self.decoder = P3Decoder(physics, camera_matrix, state_mean, state_std, dim_E, sigma_px,
-                                 shadow_keypoint)
+        self.decoder = P3Decoder(physics, camera_matrix, state_mean, state_std, dim_E, sigma_px)
 
     # --- encoder, Eqs. (6)-(7) ---
     def encode_I(self, h):
@@ -621,9 +522,6 @@ class P3VAE(nn.Module):
         mu_E, logvar_E = self.encode_E(h, mu_I)
         return torch.cat([mu_I, mu_E], 1), torch.cat([logvar_I, logvar_E], 1)  # (B, dim_I + dim_E)
 
-    def encode(self, x):
-        return self.encode_dist(x)[0]
-
     # --- decoder, Eq. (5) ---
     def f_I_theta(self, z_I):
         return self.decoder.f_I_theta(z_I)
@@ -638,12 +536,6 @@ class P3VAE(nn.Module):
         """k = 0: the frame of z; k = 1: the next frame after action a (F = one RK4 control step)."""
         return self.decoder(z[:, :self.dim_I], z[:, self.dim_I:], action, k)
 
-    def decode(self, z, action=None, k: int = 0):
-        return self.decode_mean(z, action, k).clamp(0.0, 1.0)  # (B, 3, 84, 84) in [0, 1]
-
-    def sample_prior(self, n: int, generator=None):
-        return torch.randn(n, self.latent_dim, generator=generator)
-
     def decoder_params_detached(self):
         """The decoder's parameters cut from the graph, for U's stop-gradient (buffers as they are)."""
         params = {n: p.detach() for n, p in self.decoder.named_parameters()}
@@ -654,37 +546,30 @@ class P3VAE(nn.Module):
         return p3vae_objective(self, batch)
 
 
-def next_frame_log_lik(x_next, x_hat_next, sigma=SIGMA_X):
-    """log p(x_{t+1} | F_1[f_I^theta(z_I), a_t], z_E): Eq. (5) with one RK4 control step (k = 1) -> (B,).
-
-    The same latent explains the pair (x_t, x_{t+1}) given a_t, so log p(x_t|z) + log p(x_{t+1}|z, a_t)
-    is still an ELBO's likelihood: a physics-consistent z_I must also predict the next frame.
-    """
-    return reconstruction_log_lik(x_next, x_hat_next, sigma)
-
-
 def _decode_terms(decode_fn, model, x, z_I, z_E, x_next, action):
-    """Shared by L and U: log p(x_t|z) and, given (x_next, action), the next-frame term."""
+    """Shared by L and U: log p(x_t|z) and, given (x_next, action), the next-frame term
+    log p(x_{t+1} | F_1[f_I^theta(z_I), a_t], z_E) of Eq. (5) with k = 1 (else None). The same latent
+    explains the pair (x_t, x_{t+1}) given a_t, so the sum of the two is still an ELBO's likelihood:
+    a physics-consistent z_I must also predict the next frame."""
     if x_next is None:
         return reconstruction_log_lik(x, decode_fn(z_I, z_E), model.sigma_x), None
     x_hat, x_hat_next = decode_fn(z_I, z_E, action, 0, True)
     return (reconstruction_log_lik(x, x_hat, model.sigma_x),
-            next_frame_log_lik(x_next, x_hat_next, model.sigma_x))
+            reconstruction_log_lik(x_next, x_hat_next, model.sigma_x))
 
 
 def supervised_elbo(model, x, z_I_star, x_next=None, action=None, h=None):
     """L(x, z_I*), Eq. (8) -> ((B,), info):
     E_{q(z_E|x,z_I*)}[log p(x|z_I*, z_E) + log p(z_I*) + log p(z_E) - log q(z_E|x,z_I*)]
     = log p(x|z_I*, z_E) + log p(z_I*) - KL(q(z_E|x, z_I*) || N(0, I)), one sample of z_E.
-    With (x_next, action) the likelihood of the pair adds w_next * next_frame_log_lik (Eq. 5, k = 1).
-    This term trains the decoder (f_I^theta and the renderer): U stops its gradient there.
-    """
+    With (x_next, action) the likelihood adds w_next x the next-frame term (_decode_terms).
+    This term trains the decoder (f_I^theta and the renderer): U stops its gradient there."""
     h = model.encoder(x) if h is None else h
     mu_E, logvar_E = model.encode_E(h, z_I_star)
     z_E = reparameterize(mu_E, logvar_E)
     log_lik, log_lik_next = _decode_terms(model.decoder, model, x, z_I_star, z_E, x_next, action)
     kl_E = gaussian_kl(mu_E, logvar_E)
-    elbo = log_lik + std_normal_log_prob(z_I_star) - model.beta_E * kl_E
+    elbo = log_lik + std_normal_log_prob(z_I_star) - kl_E
     info = {"L_log_lik": log_lik, "L_kl_E": kl_E}
     if log_lik_next is not None:
         elbo = elbo + model.w_next * log_lik_next
@@ -695,12 +580,10 @@ def supervised_elbo(model, x, z_I_star, x_next=None, action=None, h=None):
 def unsupervised_elbo(model, x, x_next=None, action=None, h=None):
     """U(x), Eq. (9) -> ((B,), info): E_q[log p(x|z_I, z_E) + log p(z_I) + log p(z_E) - log q(z_I, z_E|x)]
     = log p(x|z_I, z_E) - KL(q(z_I|x)||N(0,I)) - KL(q(z_E|x, mu_I)||N(0,I)), one sample of (z_I, z_E).
-    With (x_next, action) the likelihood of the pair adds w_next * next_frame_log_lik (Eq. 5, k = 1).
-
+    With (x_next, action) the likelihood adds w_next x the next-frame term (_decode_terms).
     Stop-gradient (p3VAE): the decoder runs through torch.func.functional_call with its parameters
     detached, so U never updates f_I^theta or the renderer, while its gradient still reaches the
-    encoder through z_I and z_E (the decoder's graph w.r.t. its inputs is kept).
-    """
+    encoder through z_I and z_E (the decoder's graph w.r.t. its inputs is kept)."""
     h = model.encoder(x) if h is None else h
     mu_I, logvar_I = model.encode_I(h)
     mu_E, logvar_E = model.encode_E(h, mu_I)
@@ -712,7 +595,7 @@ def unsupervised_elbo(model, x, x_next=None, action=None, h=None):
 
     log_lik, log_lik_next = _decode_terms(decode_sg, model, x, z_I, z_E, x_next, action)
     kl_I, kl_E = gaussian_kl(mu_I, logvar_I), gaussian_kl(mu_E, logvar_E)
-    elbo = log_lik - kl_I - model.beta_E * kl_E
+    elbo = log_lik - kl_I - kl_E
     info = {"U_log_lik": log_lik, "U_kl_I": kl_I, "U_kl_E": kl_E}
     if log_lik_next is not None:
         elbo = elbo + model.w_next * log_lik_next
@@ -726,23 +609,16 @@ def label_regression_loss(mu_I, z_I_star):
     return (mu_I - z_I_star).pow(2).sum(-1)
 
 
-def _as_loss(value):
-    """physics.py's loss functions return a tensor or (loss, info); take the tensor."""
-    return value[0] if isinstance(value, tuple) else value
-
-
 def physics_loss(model, z_I, mu_I_t, mu_I_next, action):
     """Physics loss P_tau of Algorithm 1, line 7 -> (loss, info):
     w_constraint * constraint_loss(f_I^theta(z_I))  (named violations of the decoded state, z_I ~ q)
     + w_ode * ODE consistency ||mu_I(x_{t+1}) - RK4(mu_I(x_t), a_t)||^2 on real consecutive frames,
-    measured in normalised units (each component divided by its data std) so that the puck, the
-    hand and the joints weigh alike. Both from physics.py (constraint_loss, ode_consistency_loss).
-    """
-    ph = model.physics
-    f = model.f_I_theta
-    constraint = _as_loss(physics_module.constraint_loss(ph, f(z_I)))
+    in normalised units (each component divided by its data std) so that the puck, the hand and the
+    joints weigh alike. Both from physics.py (constraint_loss, ode_consistency_loss)."""
+    ph, f = model.physics, model.f_I_theta
+    constraint = physics_module.constraint_loss(ph, f(z_I))
     std = model.decoder.f_I_theta.state_std
-    ode = _as_loss(physics_module.ode_consistency_loss(ph, f(mu_I_t), action, f(mu_I_next), scale=std))
+    ode = physics_module.ode_consistency_loss(ph, f(mu_I_t), action, f(mu_I_next), scale=std)
     loss = model.w_constraint * constraint + model.w_ode * ode
     return loss, {"constraint": constraint.item(), "ode": ode.item()}
 
@@ -750,33 +626,27 @@ def physics_loss(model, z_I, mu_I_t, mu_I_next, action):
 def p3vae_objective(model, batch):
     """L_Enhanced, Eq. (10), as a loss to minimise (per-sample means instead of sums, so the value
     does not depend on how many labelled frames a batch holds) -> (loss, info):
-
       - alpha * mean_s L(x, z_I*) - (1 - alpha) * mean_u U(x) + lambda * mean_s L_c
       + physics loss (Alg. 1, l.7): w_constraint * constraint + w_ode * ODE consistency.
-
     L and U include the next-frame term (Eq. 5 with k = 1) when the batch has next_image/action.
     Weights (defaults of P3VAE) and why:
       alpha = 0.5 with half of every batch drawn from the labelled 10% (train_vae's labelled_share):
         equal weight per frame; L is the only term that trains the decoder (U's gradient to it is
         stopped), so it must not be drowned by the 90% unlabelled frames.
       lambda = 1e4: L_c is in normalised units^2 (sum over dim_I), the log-likelihoods are sums over
-        21168 pixel values with 1/sigma_x^2 = 100, so their gradient on mu_I is far larger; with
-        lambda = 100 L_c did not fall at all in 150 s (U's gradient through a still-blank renderer
-        drowned it). With 1e4 the labels steer mu_I while the renderer learns, then U refines it;
-        an error of 0.01 std (~1.5 mm) costs 1 nat, like the image evidence for a sub-pixel shift.
+        21168 pixel values with 1/sigma_x^2 = 100, so their gradient on mu_I is far larger; a small
+        lambda lets U's gradient through a still-blank renderer drown L_c. With 1e4 the labels steer
+        mu_I while the renderer learns, then U refines it; an error of 0.01 std (~1.5 mm) costs
+        1 nat, like the image evidence for a sub-pixel shift.
       w_constraint = 10, w_ode = 10: violations are zero on real frames, so these terms only act when
         the encoder strays; 10 makes a 0.1-std ODE mismatch cost 0.1, a tie-breaker that does not
-        fight the labels where the smooth ODE models the contacts imperfectly. (Measured on pusher:
-        the ODE residual of the true states is 6.6e-5 std^2, of the trained encoder ~1e-3; w_ode =
-        1e4 gave the same held-out readout, 4.2 / 1.9 mm against 4.0 / 1.8 mm, in a 150 s run.)
-      w_next = 1: the next frame is a second observation of the same latent, weighted like x_t.
-    """
+        fight the labels where the smooth ODE models the contacts imperfectly.
+      w_next = 1: the next frame is a second observation of the same latent, weighted like x_t."""
     x = as_image_tensor(batch["image"])
     x1 = as_image_tensor(batch["next_image"])
     a = torch.as_tensor(batch["action"], dtype=torch.float32)
     lab = torch.as_tensor(batch["labelled"]).bool()
     state = torch.as_tensor(batch["state"], dtype=torch.float32)
-
     h = model.encoder(x)  # (B, feat), shared by L, U, L_c and the physics loss
     mu_I, logvar_I = model.encode_I(h)
     info = {}
@@ -786,13 +656,11 @@ def p3vae_objective(model, batch):
         L, L_info = supervised_elbo(model, x[lab], z_star, x1[lab], a[lab], h=h[lab])
         L_c = label_regression_loss(mu_I[lab], z_star)
         loss = loss - model.alpha * L.mean() + model.lam * L_c.mean()
-        info.update({"L": L.mean().item(), "L_c": L_c.mean().item()})
-        info.update({k: v.mean().item() for k, v in L_info.items()})
+        info.update({"L": L.mean().item(), "L_c": L_c.mean().item(), **{k: v.mean().item() for k, v in L_info.items()}})
     if (~lab).any():
         U, U_info = unsupervised_elbo(model, x[~lab], x1[~lab], a[~lab], h=h[~lab])
         loss = loss - (1.0 - model.alpha) * U.mean()
-        info.update({"U": U.mean().item()})
-        info.update({k: v.mean().item() for k, v in U_info.items()})
+        info.update({"U": U.mean().item(), **{k: v.mean().item() for k, v in U_info.items()}})
     # Alg. 1, l.7: physics loss on z_I ~ q(z_I|x) and on consecutive real frames (x_t, x_{t+1})
     mu_I_next = model.encode_I(model.encoder(x1))[0]
     z_I = reparameterize(mu_I, logvar_I)
@@ -803,53 +671,21 @@ def p3vae_objective(model, batch):
     return loss, info
 
 
-def refine_latent(model, x, x_next=None, action=None, steps: int = 30, lr: float = 0.01,
-                  batch_size: int = 100, z_start=None, log=None):
-    """Iterative inference through the trained p3-VAE decoder -> (B, latent_dim).
-
-    The encoder q(z|x) (Eqs. 6-7) is an amortised guess of each frame's latent. From its mean this
-    takes `steps` Adam steps on z = [z_I, z_E] up the log joint of Eq. (5)'s generative model,
-        log p(x_t | z) [+ w_next log p(x_t+1 | F_1[f_I^theta(z_I), a_t], z_E)] + log N(z; 0, I),
-    the next-frame term when (x_next, action) are given: the MAP latent of the decoder near the
-    encoder's answer (the idea of semi-amortised VAEs, Kim et al. 2018). The decoder's parameters
-    are untouched: gradients are taken with respect to z alone. z_start (B, latent_dim) replaces the
-    encoder's mean as the start; steps = 0 returns the start. log: a progress line per batch.
-    """
-    x = as_image_tensor(x)
-    if z_start is None:
-        with torch.no_grad():
-            z_start = model.encode(x)
-    if steps <= 0:
-        return z_start
-    if x_next is not None:
-        x_next = as_image_tensor(x_next)
-        action = torch.as_tensor(action, dtype=torch.float32)
-    refined, t0 = [], time.time()
-    for i in range(0, len(x), batch_size):
-        rows = slice(i, i + batch_size)
-        z = z_start[rows].clone().requires_grad_(True)
-        opt = torch.optim.Adam([z], lr=lr)
-        for _ in range(steps):
-            with torch.enable_grad():
-                log_lik, log_lik_next = _decode_terms(
-                    model.decoder, model, x[rows], z[:, :model.dim_I], z[:, model.dim_I:],
-                    None if x_next is None else x_next[rows], None if action is None else action[rows])
-                log_joint = log_lik + std_normal_log_prob(z)
-                if log_lik_next is not None:
-                    log_joint = log_joint + model.w_next * log_lik_next
-                # rows are independent: the sum's gradient on row b is that frame's own gradient
-                z.grad, = torch.autograd.grad(-log_joint.sum(), z)
-            opt.step()
-        refined.append(z.detach())
-        if log is not None:
-            log(f"[refine_latent] {min(i + batch_size, len(x))}/{len(x)} frames, {steps} steps each, "
-                f"{time.time() - t0:.0f} s")
-    return torch.cat(refined)
+def build_vae(method, env_name, camera_matrix, states, dim_E=2):
+    """The image model of one method of pirig.METHODS; every latent method gets the p3-VAE's
+    latent size |z_I| + dim_E (6 / 6 / 9 for reacher / pusher / pickplace at dim_E = 2).
+    states: (N, S) simulator states of the training frames (the p3-VAE's normaliser)."""
+    latent_dim = physics_module.PHYSICS[env_name].state_dim + dim_E
+    if method == "pirig":
+        mean, std = state_normaliser(states)
+        return P3VAE(env_name, camera_matrix, mean, std, dim_E=dim_E)
+    if method == "ccrig":
+        # Half of the latent describes the episode's context x_0 (Nair et al. 2020 use 4 + 4 = 8 of 16)
+        return ConditionalVAE(z_dim=latent_dim, context_dim=max(2, latent_dim // 2))
+    return BetaVAE(latent_dim=latent_dim)
 
 
-# ---------------------------------------------------------------------------------------------
-# Training (plumbing)
-# ---------------------------------------------------------------------------------------------
+# --- Training (plumbing) ----------------------------------------------------------------------
 def prepare_data(data, labelled_fraction: float = 0.1, seed: int = 0):
     """Add `labelled` (a fixed random labelled_fraction of frames keep their state label) and `x0`
     (index of the first frame of each frame's episode, for CC-VAE) to an envs.collect dict."""
@@ -868,7 +704,7 @@ def prepare_data(data, labelled_fraction: float = 0.1, seed: int = 0):
 
 
 def state_normaliser(states, min_std: float = 1e-3):
-    """(mean, std) of labelled states: the de-normalisation of f_I^theta (std floored)."""
+    """(mean, std) of states: the de-normalisation of f_I^theta (std floored)."""
     states = np.asarray(states, np.float64)
     return states.mean(0).astype(np.float32), np.maximum(states.std(0), min_std).astype(np.float32)
 
@@ -889,29 +725,21 @@ def batch_indices(data, batch_size, rng, labelled_share=None):
     if labelled_share is None:
         perm = rng.permutation(n)
         return [perm[i:i + batch_size] for i in range(0, n - batch_size + 1, batch_size)] or [perm]
-    lab = np.flatnonzero(data["labelled"])
-    unl = np.flatnonzero(~data["labelled"])
+    lab, unl = np.flatnonzero(data["labelled"]), np.flatnonzero(~data["labelled"])
     n_lab = max(1, int(round(labelled_share * batch_size)))
-    out = []
-    for _ in range(max(1, n // batch_size)):
-        out.append(np.concatenate([rng.choice(lab, n_lab), rng.choice(unl, batch_size - n_lab)]))
-    return out
+    return [np.concatenate([rng.choice(lab, n_lab), rng.choice(unl, batch_size - n_lab)])
+            for _ in range(max(1, n // batch_size))]
 
 
 def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print,
-              seed: int = 0, max_seconds: float | None = None, name: str | None = None,
-              on_epoch=None):
+              seed: int = 0, max_seconds: float | None = None):
     """Adam on model.loss over prepared data (see prepare_data) -> history (one dict per epoch).
-
     Progress line per epoch: epoch, mean loss terms, images/s. max_seconds stops early (checked
-    after every batch), so a demo can share a wall-clock budget between models. on_epoch(model)
-    runs after each epoch's line (in eval mode), e.g. to print a held-out figure.
-    """
+    after every batch), so a demo can give each model a wall-clock budget."""
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    name = name or type(model).__name__
     history, t_start = [], time.time()
     model.train()
     for epoch in range(epochs):
@@ -927,296 +755,114 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
             if max_seconds is not None and time.time() - t_start > max_seconds:
                 break
         row = {k: v / max(count, 1) for k, v in sums.items()}
-        row.update(epoch=epoch, images_per_s=n_img / max(time.time() - t0, 1e-9),
-                   seconds=time.time() - t_start)
+        row.update(epoch=epoch, images_per_s=n_img / max(time.time() - t0, 1e-9), seconds=time.time() - t_start)
         history.append(row)
         if log is not None:
             terms = " ".join(f"{k} {row[k]:.4g}" for k in sorted(sums))
-            log(f"[{name}] epoch {epoch} | {terms} | {row['images_per_s']:.0f} img/s")
-        if on_epoch is not None:
-            model.eval()
-            on_epoch(model)
-            model.train()
+            log(f"[{type(model).__name__}] epoch {epoch} | {terms} | {row['images_per_s']:.0f} img/s")
         if max_seconds is not None and time.time() - t_start > max_seconds:
             break
     model.eval()
     return history
 
 
-# ---------------------------------------------------------------------------------------------
-# Demo and bench (plumbing): python vae.py --demo ENV | --bench
-# ---------------------------------------------------------------------------------------------
-# Latent sizes: rlkit's RIG pusher example uses representation_size = 4 (hand xy + puck xy); we
-# keep 4 for reacher/pusher and give pickplace 8 for its 7 state components.
-LATENT_DIM = {"reacher": 4, "pusher": 4, "pickplace": 8}
+# --- Demo (plumbing): python vae.py --demo ENV ------------------------------------------------
+def _arg(default, help):
+    """A dataclass field with its --help line (as agent.arg; this module does not import agent)."""
+    return field(default=default, metadata={"help": help})
 
 
 @dataclass
 class DemoConfig:
-    env: str = "pusher"              # which env of envs.ENVS
-    out: str = "/tmp/vae_demo"       # folder for the PNGs
-    frames: int = 4000               # training frames from envs.collect
-    test_frames: int = 500           # held-out frames (their own episodes and seed)
-    labelled_fraction: float = 0.1   # share of training frames that keep their state label
-    seconds_beta: float = 60.0       # wall-clock training budget of the beta-VAE
-    seconds_cvae: float = 60.0       # ... of the CC-VAE
-    seconds_p3: float = 150.0        # ... of the p3-VAE
-    seconds_p3_low_lr: float = 0.0   # then a second p3-VAE phase at lr 1e-4 (fresh Adam), if > 0
-    batch_size: int = 32             # 32 beat 64 per wall-clock second on one core (more steps)
-    epochs: int = 1000               # upper bound; the budgets stop training first
-    prior_samples: int = 1000        # prior draws for the validity share
-    sir_candidates: int = 100        # N candidates per SIR draw of the physics filter
-    seed: int = 0                    # seed of data collection and training
-    fine_encoder: bool = False       # p3-VAE with ConvEncoder(fine=True) (issue 3; off by default)
-    hand_shadow: bool = False        # pickplace frames with envs' opt-in disc below the hand (issue 3)
-    shadow_keypoint: bool = False    # ... and the p3-VAE's physics layer draws the disc's key point
-    refine_steps: int = 30           # (a) also after refine_latent's steps on the held-out frames; 0: off
-    p3_weights: str = ""             # start the p3-VAE from a demo's saved weights (same flags);
-                                     # with --seconds-p3 0 the demo only evaluates them
-
-
-def state_parts(state_names):
-    """Group state components into parts: 'hand_x','hand_y' -> 'hand'; 'q1' stays 'q1'."""
-    parts = {}
-    for i, n in enumerate(state_names):
-        key = n.rsplit("_", 1)[0] if n.endswith(("_x", "_y", "_z")) else n
-        parts.setdefault(key, []).append(i)
-    return parts
-
-
-def readout_errors(y_hat, y_true, state_names):
-    """Mean Euclidean error per part (metres for positions, rad for joints, m for the grip)."""
-    err = np.abs(np.asarray(y_hat) - np.asarray(y_true))
-    return {part: float(np.linalg.norm(err[:, idx], axis=1).mean())
-            for part, idx in state_parts(state_names).items()}
-
-
-def ray_split(err, points, centre):
-    """Split 3-D readout errors (B, 3) at true points (B, 3) into the part along the camera's view
-    ray through each point and the part across it -> (along, across), each (B,) in metres. A single
-    view fixes a point's two image coordinates; along the ray only its apparent size changes."""
-    ray = points - centre
-    ray = ray / np.linalg.norm(ray, axis=1, keepdims=True)
-    along = (err * ray).sum(1)
-    return np.abs(along), np.linalg.norm(err - along[:, None] * ray, axis=1)
-
-
-@torch.no_grad()
-def physics_filtered_prior(model, n_draws, n_candidates, generator=None):
-    """The physics filter: each draw takes N prior candidates z ~ N(0, I) and keeps ONE with
-    probability proportional to the physics validity P(f_I^theta(z_I)) (sampling-importance-
-    resampling, not top-1) -> (n_draws, latent_dim)."""
-    ph = model.physics
-    z = model.sample_prior(n_draws * n_candidates, generator).view(n_draws, n_candidates, -1)
-    w = ph.validity(ph.to_ode(model.physical_state(z.flatten(0, 1)))).view(n_draws, n_candidates)
-    w = w.clamp_min(0) + 1e-12  # all-zero rows fall back to uniform
-    pick = torch.multinomial(w, 1, generator=generator).squeeze(1)  # (n_draws,)
-    return z[torch.arange(n_draws), pick]  # (n_draws, N, latent) -> (n_draws, latent)
+    """Options of `python vae.py --demo ENV`. The models are the pipeline's (build_vae, dim_E = 2)."""
+    out: str = _arg("", "folder for the PNGs (default: vae_demo_<env> in the current directory)")
+    frames: int = _arg(4000, "training frames from envs.collect")
+    test_frames: int = _arg(500, "held-out frames (later episodes of the same random exploration)")
+    labelled_fraction: float = _arg(0.1, "share of training frames that keep their state label")
+    seconds_beta: float = _arg(60.0, "wall-clock training budget of the beta-VAE (RIG); 0: untrained")
+    seconds_cvae: float = _arg(60.0, "wall-clock training budget of the CC-VAE (CC-RIG); 0: untrained")
+    seconds_p3: float = _arg(150.0, "wall-clock training budget of the p3-VAE (PI-RIG); 0: untrained")
+    batch_size: int = _arg(32, "training batch size")
+    epochs: int = _arg(1000, "upper bound on the epochs of each model; the budgets stop training first")
+    prior_samples: int = _arg(1000, "p3-VAE prior draws for the valid share")
+    sir_candidates: int = _arg(100, "prior candidates N per draw of the physics filter (SIR)")
+    seed: int = _arg(0, "seed of data collection, labels and training")
 
 
 def save_grid(path, rows, labels):
-    """rows: list of (n, 84, 84, 3) uint8 arrays, one figure row each, with a label."""
-    import matplotlib
-    matplotlib.use("Agg")
+    """Tile rows of n frames ((n, 3, 84, 84) float tensors or (n, 84, 84, 3) uint8) into one PNG."""
     import matplotlib.pyplot as plt
 
-    n = max(len(r) for r in rows)
-    fig, axes = plt.subplots(len(rows), n, figsize=(1.3 * n, 1.4 * len(rows)), squeeze=False)
-    for i, (row, label) in enumerate(zip(rows, labels)):
-        for j in range(n):
-            ax = axes[i, j]
-            ax.axis("off")
-            if j < len(row):
-                ax.imshow(row[j], interpolation="nearest")
-        axes[i, 0].set_title(label, fontsize=7, loc="left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    rows = [(r.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy() if torch.is_tensor(r) else r for r in rows]
+    plt.imsave(path, np.concatenate([np.concatenate(list(r), 1) for r in rows], 0))
+    print(f"{path}, rows from the top: " + "; ".join(labels))
 
 
-def print_readout(title, y_hat, test, env, names):
-    """The demo's (a): mean readout error per part, along / across the view ray, and for the cube
-    where it rests and where the hand hides it."""
+@torch.no_grad()
+def run_demo(env_name: str, cfg: DemoConfig):
+    """Train the pipeline's three image models on one env's random-exploration frames; print the
+    p3-VAE's z_I readout on held-out frames and the valid share of its prior samples without and
+    with the physics filter; write reconstructions.png and prior_samples.png (rows of 8 frames)."""
     import envs
 
-    print(title)
-    for part, e in readout_errors(y_hat, test["state"], names).items():
-        unit = "rad" if part.startswith("q") else "m"
-        flag = "" if unit == "rad" or part == "grip" else ("  (target <= 0.01 m: met)" if e <= 0.01
-                                                         else "  (target <= 0.01 m: MISSED)")
-        print(f"    {part:6s} {e:.4f} {unit}{flag}")
-    centre, s = envs.camera_centre(env.camera_matrix()), test["state"]
-    for part, idx in state_parts(names).items():
-        if len(idx) == 3:  # where a single view is weak: along the view ray (issue 3)
-            along, across = ray_split(y_hat[:, idx] - s[:, idx], s[:, idx], centre)
-            print(f"    {part:6s} along the camera's view ray {along.mean():.4f} m, across it {across.mean():.4f} m")
-    if "cube_z" in names:
-        cube = state_parts(names)["cube"]
-        err = np.linalg.norm(y_hat[:, cube] - s[:, cube], axis=1)
-
-        def on(mask):  # the cube's mean error over the frames of mask (nan if there are none)
-            return f"{err[mask].mean() if mask.any() else float('nan'):.4f} m ({mask.sum()} frames)"
-
-        rest = s[:, names.index("cube_z")] <= envs.cube_rest_z(env.scene)
-        print(f"    cube resting on the table {on(rest)}, off it {on(~rest)}")
-        hid = envs.cube_visible_share(env, s) < 0.75  # one view cannot place a hidden cube
-        print(f"    cube where the hand hides over a quarter of it {on(hid)}, elsewhere {on(~hid)}")
-
-
-def run_demo(cfg: DemoConfig):
-    import envs
-
-    if cfg.shadow_keypoint and not cfg.hand_shadow:
-        raise ValueError("--shadow-keypoint draws the disc of --hand-shadow: pass both")
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
     torch.set_num_threads(1)
-    seed_everything(cfg.seed)
-    os.makedirs(cfg.out, exist_ok=True)
-    env = envs.make(cfg.env, **({"hand_shadow": True} if cfg.hand_shadow else {}))
-    t0 = time.time()
-    data = envs.collect(env, cfg.frames, np.random.default_rng(cfg.seed))
-    test = envs.collect(env, cfg.test_frames, np.random.default_rng(cfg.seed + 1000))
+    out = cfg.out or f"vae_demo_{env_name}"
+    os.makedirs(out, exist_ok=True)
+    env, t0 = envs.make(env_name), time.time()
+    data = prepare_data(envs.collect(env, cfg.frames, rng), cfg.labelled_fraction, cfg.seed)
+    test = prepare_data(envs.collect(env, cfg.test_frames, rng))
     print(f"collected {cfg.frames} + {cfg.test_frames} frames in {time.time() - t0:.1f} s")
-    data = prepare_data(data, cfg.labelled_fraction, cfg.seed)
-    mean, std = state_normaliser(data["state"][data["labelled"]])
+    models = {}
+    for method, seconds in (("rig", cfg.seconds_beta), ("ccrig", cfg.seconds_cvae), ("pirig", cfg.seconds_p3)):
+        models[method] = build_vae(method, env_name, env.camera_matrix(), data["state"])
+        if seconds > 0:
+            with torch.enable_grad():
+                train_vae(models[method], data, cfg.epochs, cfg.batch_size, seed=cfg.seed, max_seconds=seconds)
+    beta, cvae, p3 = models["rig"], models["ccrig"], models["pirig"]
 
-    beta_vae = BetaVAE(LATENT_DIM[cfg.env])
-    cvae = ConditionalVAE(LATENT_DIM[cfg.env], 4)
-    p3 = P3VAE(cfg.env, env.camera_matrix(), mean, std, fine_encoder=cfg.fine_encoder,
-               shadow_keypoint=cfg.shadow_keypoint)
-    names = envs.SCENE[cfg.env]["state_names"]
-
-    def held_out_state(model):  # f_I^theta(mu_I(x)) of the held-out frames
-        with torch.no_grad():
-            return model.physical_state(model.encode(test["image"])).numpy()
-
-    weights = os.path.join(cfg.out, f"{cfg.env}_p3vae.pt")
-
-    def readout_progress(model):  # one line per p3-VAE epoch (is the readout still improving?),
-        errs = readout_errors(held_out_state(model), test["state"], names)  # and its weights so far
-        print("[P3VAE] held-out readout | " + " ".join(f"{k} {v:.4f}" for k, v in errs.items()))
-        torch.save(model.state_dict(), weights)
-
-    if cfg.p3_weights:
-        try:
-            p3.load_state_dict(torch.load(cfg.p3_weights))
-        except RuntimeError as e:
-            raise ValueError(f"{cfg.p3_weights} does not fit this p3-VAE: pass the --fine-encoder / "
-                             f"--shadow-keypoint flags of the demo that saved it ({e})") from e
-        print(f"p3-VAE weights loaded from {cfg.p3_weights}")
-    for model, secs in ((beta_vae, cfg.seconds_beta), (cvae, cfg.seconds_cvae), (p3, cfg.seconds_p3)):
-        if secs > 0:  # 0: leave the model as it is (untrained, or the loaded p3-VAE)
-            train_vae(model, data, cfg.epochs, batch_size=cfg.batch_size, max_seconds=secs,
-                      seed=cfg.seed, on_epoch=readout_progress if model is p3 else None)
-    if cfg.seconds_p3_low_lr > 0:  # Adam's steps at 1e-3 leave the readout noisy epoch to epoch
-        train_vae(p3, data, cfg.epochs, batch_size=cfg.batch_size, lr=1e-4, seed=cfg.seed,
-                  max_seconds=cfg.seconds_p3_low_lr, on_epoch=readout_progress, name="P3VAE lr 1e-4")
-
-    # (a) z_I readout on held-out frames: f_I^theta(mu_I(x)) against the simulator state, then
-    # f_I^theta(z_I) of the latent refine_latent finds from there through the decoder
-    print_readout(f"(a) p3-VAE z_I readout (the encoder's mu_I), mean error per part on "
-                  f"{cfg.test_frames} held-out frames:", held_out_state(p3), test, env, names)
-    if cfg.refine_steps > 0:
-        t0 = time.time()
-        z = refine_latent(p3, test["image"], test["next_image"], test["action"], cfg.refine_steps, log=print)
-        with torch.no_grad():
-            y_refined = p3.physical_state(z).numpy()
-        print_readout(f"(a') the same after refine_latent ({cfg.refine_steps} Adam steps on z up log p(x_t, "
-                      f"x_t+1 | z, a_t) + log p(z) through the decoder; {time.time() - t0:.0f} s):",
-                      y_refined, test, env, names)
-
-    # (b) physically valid share of prior samples, without and with the physics filter (SIR)
-    g = torch.Generator().manual_seed(cfg.seed)
-    with torch.no_grad():
-        z_raw = p3.sample_prior(cfg.prior_samples, g)
-        z_sir = physics_filtered_prior(p3, cfg.prior_samples, cfg.sir_candidates, g)
-        valid_raw = np.asarray(env.is_valid(p3.physical_state(z_raw).numpy())).mean()
-        valid_sir = np.asarray(env.is_valid(p3.physical_state(z_sir).numpy())).mean()
-    print(f"(b) valid share of p3-VAE prior samples (env.is_valid of f_I^theta(z_I)): "
-          f"{valid_raw:.3f} without filter, {valid_sir:.3f} with the physics filter "
-          f"(SIR over N={cfg.sir_candidates})")
-
-    # PNGs: reconstructions, next-frame predictions, prior samples
+    # (a) z_I readout on held-out frames: f_I^theta(mu_I(x)) against the simulator state
+    y_hat = p3.physical_state(p3.encode(test["image"])).numpy()
+    err = np.abs(y_hat - test["state"]).mean(0)  # (S,) mean absolute error per state component
+    print(f"(a) p3-VAE z_I readout f_I^theta(mu_I(x)) on {cfg.test_frames} held-out frames, mean absolute error "
+          "(m; rad for joints): " + ", ".join(f"{n} {e:.4f}" for n, e in zip(p3.physics.state_names, err)))
+    # (b) physically valid share of prior samples, without and with the physics filter: per draw,
+    # N prior candidates, ONE kept with probability proportional to P(f_I^theta(z_I)) (SIR, not top-1)
+    z_raw, n, N = p3.sample_prior(cfg.prior_samples), cfg.prior_samples, cfg.sir_candidates
+    z = p3.sample_prior(n * N).view(n, N, -1)
+    w = p3.physics.validity(p3.physical_state(z.flatten(0, 1))).view(n, N)
+    z_sir = z[torch.arange(n), torch.multinomial(w.clamp_min(0) + 1e-12, 1).squeeze(1)]  # all-zero rows: uniform
+    valid = [np.mean(env.is_valid(p3.physical_state(z).numpy())) for z in (z_raw, z_sir)]
+    print(f"(b) valid share of p3-VAE prior samples (env.is_valid of f_I^theta(z_I)): {valid[0]:.3f} "
+          f"without filter, {valid[1]:.3f} with the physics filter (SIR over N = {cfg.sir_candidates})")
+    # PNGs: reconstructions with the p3-VAE's next-frame prediction; prior samples
     k = 8
     idx = np.linspace(0, cfg.test_frames - 1, k).astype(int)
-    x = test["image"][idx]
-    with torch.no_grad():
-        rec_b = to_uint8_image(beta_vae.decode(beta_vae.encode(x)))
-        x0 = test["image"][prepare_data(test)["x0_index"][idx]]  # each frame's episode start
-        rec_c = to_uint8_image(cvae.decode(cvae.encode(x, x0)))
-        rec_p = to_uint8_image(p3.decode(p3.encode(x)))
-        save_grid(os.path.join(cfg.out, f"{cfg.env}_reconstructions.png"), [x, rec_b, rec_c, rec_p],
-                  ["real x_t", "beta-VAE", "CC-VAE (x0 = episode start)", "p3-VAE"])
-        a = torch.as_tensor(test["action"][idx])
-        nxt = to_uint8_image(p3.decode(p3.encode(x), a, k=1))
-        save_grid(os.path.join(cfg.out, f"{cfg.env}_next_frame.png"),
-                  [x, test["next_image"][idx], nxt, rec_p],
-                  ["x_t", "real x_t+1", "p3 k=1: RK4(mu_I, a_t)", "p3 k=0"])
-        prior_b = to_uint8_image(beta_vae.decode(beta_vae.sample_prior(k, g)))
-        prior_c = to_uint8_image(cvae.decode(cvae.sample_prior(x0[:1], n=k, generator=g)))
-        prior_p = to_uint8_image(p3.decode(z_raw[:k]))
-        prior_s = to_uint8_image(p3.decode(z_sir[:k]))
-        save_grid(os.path.join(cfg.out, f"{cfg.env}_prior_samples.png"),
-                  [prior_b, prior_c, prior_p, prior_s],
-                  ["beta-VAE z~N(0,I)", "CC-VAE [z, c(x0)]", "p3-VAE z~N(0,I)", "p3-VAE physics filter"])
-    print(f"PNGs in {cfg.out}: {cfg.env}_reconstructions.png, {cfg.env}_next_frame.png, "
-          f"{cfg.env}_prior_samples.png; p3-VAE weights (saved after every epoch): {weights}")
+    x, x0, a = test["image"][idx], test["image"][test["x0_index"][idx]], torch.as_tensor(test["action"][idx])
+    save_grid(os.path.join(out, "reconstructions.png"),
+              [x, beta.decode(beta.encode(x)), cvae.decode(cvae.encode(x, x0)), p3.decode(p3.encode(x)),
+               test["next_image"][idx], p3.decode(p3.encode(x), a, k=1)],
+              ["real x_t", "beta-VAE", "CC-VAE (x0 = episode start)", "p3-VAE", "real x_t+1",
+               "p3-VAE k = 1: RK4(mu_I, a_t)"])
+    save_grid(os.path.join(out, "prior_samples.png"),
+              [beta.decode(beta.sample_prior(k)), cvae.decode(cvae.sample_prior(x0[:1], n=k)),
+               p3.decode(z_raw[:k]), p3.decode(z_sir[:k])],
+              ["beta-VAE z ~ N(0, I)", "CC-VAE [z, c(x0)]", "p3-VAE z ~ N(0, I)", "p3-VAE physics filter"])
     env.close()
 
 
-def run_bench(env_name: str = "pusher", steps: int = 8, batch_size: int = 64):
-    """images/s of one Adam training step of each VAE at batch 64 (random frames, real camera)."""
-    import envs
+def main(argv=None):
+    from pirig import add_config_args, config_from_args  # lazy: pirig imports this module
 
-    torch.set_num_threads(1)
-    env = envs.make(env_name)
-    A = env.action_dim
-    rng = np.random.default_rng(0)
-    states = np.stack([env.sample_state(rng) for _ in range(batch_size)]).astype(np.float32)
-    batch = {
-        "image": torch.as_tensor(rng.integers(0, 256, (batch_size, 84, 84, 3), dtype=np.uint8)),
-        "next_image": torch.as_tensor(rng.integers(0, 256, (batch_size, 84, 84, 3), dtype=np.uint8)),
-        "action": torch.as_tensor(rng.uniform(-1, 1, (batch_size, A)).astype(np.float32)),
-        "state": torch.as_tensor(states), "next_state": torch.as_tensor(states),
-        "labelled": torch.as_tensor(np.arange(batch_size) < batch_size // 2),
-    }
-    batch["x0"] = batch["image"]
-    mean, std = state_normaliser(states)
-    models = {"BetaVAE": BetaVAE(LATENT_DIM[env_name]), "ConditionalVAE": ConditionalVAE(),
-              "P3VAE": P3VAE(env_name, env.camera_matrix(), mean, std)}
-    for name, model in models.items():
-        opt = torch.optim.Adam(model.parameters(), 1e-3)
-        for i in range(steps + 2):
-            if i == 2:
-                t0 = time.time()  # two warm-up steps
-            loss, _ = model.loss(batch)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        dt = (time.time() - t0) / steps
-        print(f"{name:15s} batch {batch_size}: {1000 * dt:6.1f} ms/step, {batch_size / dt:7.0f} images/s")
-    env.close()
-
-
-def main():
     sys.stdout.reconfigure(line_buffering=True)  # progress lines show up when piped to a file
-    p = argparse.ArgumentParser(description="beta-VAE, CC-VAE and p3-VAE for PI-RIG: demo and bench")
-    p.add_argument("--demo", metavar="ENV", help="collect, train the three VAEs, write PNGs, print figures")
-    p.add_argument("--bench", action="store_true", help="images/s of one training step at batch 64")
-    for f, v in DemoConfig.__dataclass_fields__.items():
-        if f == "env":
-            continue
-        if isinstance(v.default, bool):
-            p.add_argument("--" + f.replace("_", "-"), action="store_true")
-        else:
-            p.add_argument("--" + f.replace("_", "-"), type=type(v.default), default=v.default)
-    args = p.parse_args()
-    if args.bench:
-        run_bench()
-    if args.demo:
-        kw = {f: getattr(args, f) for f in DemoConfig.__dataclass_fields__ if f != "env"}
-        run_demo(DemoConfig(env=args.demo, **kw))
-    if not (args.bench or args.demo):
-        p.print_help()
+    p = argparse.ArgumentParser(description=run_demo.__doc__.replace("\n    ", " "),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--demo", metavar="ENV", required=True, choices=list(physics_module.PHYSICS),
+                   help="the env: " + ", ".join(physics_module.PHYSICS))
+    add_config_args(p, DemoConfig)
+    args = p.parse_args(argv)
+    run_demo(args.demo, config_from_args(args, DemoConfig))
 
 
 if __name__ == "__main__":
