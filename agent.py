@@ -1,31 +1,23 @@
 """Goal-conditioned TD3 with a HER replay buffer: the learner every PI-RIG method shares.
 
-Implements the goal-conditioned Q-learning of the paper's Section 3.1: the Bellman error L_Q of
-Eq. (2), with TD3's clipped double-Q target standing in for the max over a'. The actor and the
-twin critics take [observation, goal], true states (Oracle) or VAE latents (RIG, Skew-Fit,
-CC-RIG, PI-RIG); the caller passes the reward function and the "env" goal sampler to the buffer.
-
-Contents, top to bottom
-- `arg`, `TD3Config`     a config field with its help line; the hyperparameters (one help line each).
-- `Normalizer`           running mean/std of observations and goals (HER's o_norm / g_norm).
-- `td3_backup`, `critic_loss`, `actor_loss`, `polyak_update`   the TD3 math, module-level.
-- `TD3`                  networks, optimisers, `act`, `explore`, `update`, state dicts.
-- `HERBuffer`            whole-episode storage, goal relabelling, optional uint8 images.
-- `oracle_goal_index`    the part of the env goal the state-based Oracle is given.
+Implements the goal-conditioned Q-learning of the paper's Section 3.1: the Bellman error L_Q of Eq. (2),
+with TD3's clipped double-Q target standing in for the max over a'. The actor and the twin critics take
+[observation, goal], true states (Oracle) or VAE latents (RIG, Skew-Fit, CC-RIG, PI-RIG); the caller
+passes the reward function and the "env" goal sampler to the buffer. Top to bottom: config, networks
+and `Normalizer`, the TD3 math, `TD3`, `HERBuffer`, the Oracle's goal. Two traps are flagged where
+they happen: time-limit truncation is not a terminal (`done` is the true terminal only, so a cut
+episode bootstraps), and target actions are clipped to the action box.
 
 References
 - TD3: S. Fujimoto, H. van Hoof, D. Meger, "Addressing Function Approximation Error in
   Actor-Critic Methods", ICML 2018 (clipped double-Q, target policy smoothing, delayed actor).
 - HER: M. Andrychowicz et al., "Hindsight Experience Replay", NeurIPS 2017 (future strategy,
   running observation normalisation with clipping at 5 sigma).
-- RIG: A. Nair, V. Pong et al., "Visual Reinforcement Learning with Imagined Goals", NeurIPS
-  2018; its code (rlkit, `examples/rig/pusher/rig.py` and `oracle.py`) is the source of the
-  relabel fractions 0.1 rollout / 0.5 env / 0.4 future, batch 128, 4 updates per env step,
-  [400, 300] networks, 4000 random steps; rlkit's `TD3Trainer` defaults give gamma 0.99,
-  tau 0.005, policy delay 2, target noise 0.2 clipped at 0.5, Adam 1e-3 for both nets.
-
-Two traps are flagged where they happen: time-limit truncation is not a terminal (`done` is the
-true terminal only, so a cut episode bootstraps), and target actions are clipped to the action box.
+- RIG: A. Nair, V. Pong et al., "Visual Reinforcement Learning with Imagined Goals", NeurIPS 2018; its
+  code (rlkit, `examples/rig/pusher/rig.py` and `oracle.py`) is the source of the relabel fractions
+  0.1 rollout / 0.5 env / 0.4 future, batch 128, 4 updates per env step, [400, 300] networks, 4000
+  random steps; rlkit's `TD3Trainer` defaults give gamma 0.99, tau 0.005, policy delay 2, target
+  noise 0.2 clipped at 0.5, Adam 1e-3 for both nets.
 """
 import copy
 from dataclasses import dataclass, field
@@ -45,8 +37,7 @@ def arg(default, help):
 class TD3Config:
     """TD3 + HER hyperparameters; sources in brackets. Sizes are chosen for a CPU thread: 128x128
     nets update about twice as fast as 256x256 and three times as fast as rlkit's 400x300 at batch
-    256, and one update per env step (rlkit: 4 at batch 128) keeps a 100k-step run to minutes.
-    """
+    256, and one update per env step (rlkit: 4 at batch 128) keeps a 100k-step run to minutes."""
     hidden: tuple = arg((128, 128), "hidden layer sizes of the actor and of each critic (rlkit RIG: 400 300)")
     gamma: float = arg(0.99, "discount (rlkit RIG; TD3)")
     tau: float = arg(0.005, "Polyak factor of the target nets (TD3 paper; rlkit TD3Trainer default)")
@@ -70,10 +61,9 @@ class TD3Config:
 def mlp(sizes, out_act=None):
     """Fully connected ReLU net; `sizes` = (in, hidden..., out)."""
     layers = []
-    for i in range(len(sizes) - 1):
-        layers += [nn.Linear(sizes[i], sizes[i + 1]), nn.ReLU()]
-    layers[-1:] = [] if out_act is None else [out_act]  # no ReLU after the output layer
-    return nn.Sequential(*layers)
+    for n_in, n_out in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(n_in, n_out), nn.ReLU()]
+    return nn.Sequential(*layers[:-1], *([] if out_act is None else [out_act]))  # no ReLU after the output
 
 
 class Actor(nn.Module):
@@ -99,13 +89,11 @@ class Critic(nn.Module):
 
 
 class Normalizer(nn.Module):
-    """Running mean/std of a vector input; x -> clip((x - mean) / std, +-clip), as HER's o_norm /
-    g_norm (std floored at eps = 1e-2); `enabled=False` makes it the identity. TD3.update feeds it
-    the obs and goals of every training batch (the relabelled training distribution) and `act` uses
-    the same statistics. HER clips at 5 std, our default at 100: with a fixed nominal reset an
-    object coordinate's std is first only the reset noise (pusher puck: ~6 mm), so a 5-std clip
-    would hide every displacement beyond ~3 cm from the critic until enough pushes were stored.
-    """
+    """Running mean/std of a vector input; x -> clip((x - mean) / std, +-clip), as HER's o_norm / g_norm
+    (std floored at eps = 1e-2); `enabled=False` makes it the identity. TD3.update feeds it every training
+    batch (the relabelled distribution); `act` uses the same statistics. HER clips at 5 std, we at 100:
+    with a fixed nominal reset an object coordinate's std is first only the reset noise (pusher puck:
+    ~6 mm), so a 5-std clip would hide from the critic every push beyond ~3 cm until many are stored."""
 
     def __init__(self, dim, clip=100.0, eps=1e-2, enabled=True):
         super().__init__()
@@ -120,8 +108,7 @@ class Normalizer(nn.Module):
         if not self.enabled:
             return
         x = x.detach().to(torch.float64)
-        n_b = x.shape[0]
-        mean_b = x.mean(0)
+        n_b, mean_b = x.shape[0], x.mean(0)
         m2_b = ((x - mean_b) ** 2).sum(0)
         n = self.count + n_b
         delta = mean_b - self.mean
@@ -140,18 +127,15 @@ class Normalizer(nn.Module):
 def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None):
     """TD3's target for Eq. (2): r + gamma (1 - d) min_i Q_targ_i(s', g, a'~), with
     a'~ = clip(pi_targ(s', g) + clip(target_noise * eps, +-noise_clip), -1, 1), eps ~ N(0, I)
-    (target policy smoothing, Fujimoto et al. 2018, Sec. 5.3); the min of the twin target critics
-    is the clipped double-Q estimate (Sec. 4.2) that replaces max_a' Q(s', a', g) of Eq. (2).
-    `done` is the TRUE terminal only: a time-limit cut must bootstrap (done = 0). `eps` may be
-    given (tests); otherwise it is drawn with torch's global generator."""
+    (target policy smoothing, Fujimoto et al. 2018, Sec. 5.3); the min of the twin target critics is the
+    clipped double-Q estimate (Sec. 4.2) that replaces max_a' Q(s', a', g) of Eq. (2). `done` is the TRUE
+    terminal only: a time-limit cut must bootstrap (done = 0). eps: given (tests) or torch's global RNG."""
     with torch.no_grad():
         a_targ = pi_targ(next_x)
         if eps is None:
             eps = torch.randn_like(a_targ)
-        # Target policy smoothing: clipped noise, then clip to the action box
         epsilon = (target_noise * eps).clamp(-noise_clip, noise_clip)
-        a2 = (a_targ + epsilon).clamp(-1.0, 1.0)
-        # Clipped double-Q: the smaller of the twin target critics
+        a2 = (a_targ + epsilon).clamp(-1.0, 1.0)  # the target action clipped to the action box
         q_pi_targ = torch.min(q1_targ(next_x, a2), q2_targ(next_x, a2))
         return reward + gamma * (1.0 - done) * q_pi_targ
 
@@ -196,24 +180,22 @@ class TD3:
         self.rng = np.random.default_rng(seed)  # exploration noise only
         in_dim = obs_dim + goal_dim
         self.pi = Actor(in_dim, action_dim, cfg.hidden)
-        self.q1 = Critic(in_dim, action_dim, cfg.hidden)
-        self.q2 = Critic(in_dim, action_dim, cfg.hidden)
-        self.pi_targ, self.q1_targ, self.q2_targ = (copy.deepcopy(m) for m in (self.pi, self.q1, self.q2))
-        for m in (self.pi_targ, self.q1_targ, self.q2_targ):
-            m.requires_grad_(False)
+        self.q1, self.q2 = (Critic(in_dim, action_dim, cfg.hidden) for _ in range(2))
+        self.pi_targ, self.q1_targ, self.q2_targ = (copy.deepcopy(m).requires_grad_(False)
+                                                    for m in (self.pi, self.q1, self.q2))
         self.obs_norm = Normalizer(obs_dim, cfg.norm_clip, enabled=cfg.normalize)
         self.goal_norm = Normalizer(goal_dim, cfg.norm_clip, enabled=cfg.normalize)
         # fused Adam: the same update rule in one kernel per step (faster on a CPU)
         self.pi_opt = torch.optim.Adam(self.pi.parameters(), lr=cfg.lr_actor, fused=True)
-        self.q_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr_critic, fused=True)
+        q_params = [*self.q1.parameters(), *self.q2.parameters()]
+        self.q_opt = torch.optim.Adam(q_params, lr=cfg.lr_critic, fused=True)
         self.n_updates = 0
 
     @torch.no_grad()
     def act(self, obs, goal, noise_std=0.0):
         """pi(obs, goal) (+ N(0, noise_std^2)) clipped to [-1, 1]; numpy (.., O), (.., G) -> (.., A).
         The nets have no dropout or batch norm, so no train/eval mode switch is needed."""
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32))
-        g = torch.as_tensor(np.asarray(goal, dtype=np.float32))
+        o, g = (torch.as_tensor(np.asarray(v, dtype=np.float32)) for v in (obs, goal))
         x = torch.cat([self.obs_norm(o), self.goal_norm(g)], dim=-1)  # (.., O+G)
         a = self.pi(x).numpy()
         if noise_std > 0:
@@ -271,22 +253,18 @@ class TD3:
 class HERBuffer:
     """Replay of whole episodes with hindsight goal relabelling (HER; rlkit's RIG buffer).
 
-    Each sampled transition (s_t, a_t, s_{t+1}) gets its goal from one of three sources, with
-    probabilities `fractions` = (rollout, env, future):
-    - rollout: the goal the episode was collected with at step t;
-    - env:     a fresh goal from `env_goal_sampler(n, rng)` (Oracle: env goals; latent methods:
-               VAE prior samples / their own sampler);
-    - future:  the achieved goal of a uniformly drawn later step t' in [t+1, T] of the same
-               episode (t' = t+1 is s_{t+1}, t' = T the final observation).
-    Without a sampler the env share is dropped and the other two are renormalised, e.g.
-    (0.1, 0.5, 0.4) -> (0.2, 0, 0.8), which is HER's future strategy with k = 4. The reward is
-    ALWAYS recomputed, reward_fn(achieved_goal_{t+1}, goal), so a relabelled transition is
-    rewarded as the caller's compute_reward would; `done` is the stored true terminal of step t.
-
+    A sampled transition (s_t, a_t, s_{t+1}) gets its goal from one of three sources, with
+    probabilities `fractions` = (rollout, env, future): rollout, the episode's own goal at step t;
+    env, a fresh goal from `env_goal_sampler(n, rng)` (Oracle: env goals; latent methods: VAE prior
+    samples or their own sampler); future, the achieved goal of a uniformly drawn later step t' in
+    [t+1, T] of the same episode (t' = t+1 is s_{t+1}, t' = T the final observation). Without a
+    sampler the env share is dropped and the other two renormalised, e.g. (0.1, 0.5, 0.4) ->
+    (0.2, 0, 0.8), HER's future strategy with k = 4. The reward is ALWAYS recomputed,
+    reward_fn(achieved_goal_{t+1}, goal), as the caller's compute_reward would; `done` is the
+    stored true terminal of step t.
     Capacity is in transitions, stored as (capacity // horizon) episode slots used as a ring.
     With `image_shape`, one uint8 image per observation is kept (Skew-Fit): `images[e, t]` is the
-    frame encoded as `obs[e, t]`; `frame_index()` lists the stored (e, t), `relabel_all` re-encodes.
-    """
+    frame encoded as `obs[e, t]`; `frame_index()` lists the stored (e, t), `relabel_all` re-encodes."""
 
     def __init__(self, obs_dim, goal_dim, action_dim, horizon, capacity, reward_fn,
                  env_goal_sampler=None, fractions=(0.1, 0.5, 0.4), image_shape=None):
@@ -315,26 +293,26 @@ class HERBuffer:
 
     def add_episode(self, obs, achieved_goal, action, goal, terminated=None, images=None):
         """Store one episode: obs/achieved_goal (T+1, .), action (T, A), goal (G,) or (T, G)."""
-        action = np.asarray(action, np.float32)
+        action, obs, achieved_goal = (np.asarray(v, np.float32) for v in (action, obs, achieved_goal))
         T = action.shape[0]
-        obs, achieved_goal = np.asarray(obs, np.float32), np.asarray(achieved_goal, np.float32)
         if not 1 <= T <= self.horizon or action.shape != (T, self.action_dim):
-            raise ValueError(f"action must be (T, {self.action_dim}) with 1 <= T <= {self.horizon}, got {action.shape}")
+            raise ValueError(f"action must be (T, {self.action_dim}) with 1 <= T <= {self.horizon}, "
+                             f"got {action.shape}")
         if obs.shape != (T + 1, self.obs_dim) or achieved_goal.shape != (T + 1, self.goal_dim):
-            raise ValueError(f"obs/achieved_goal must be ({T + 1}, {self.obs_dim}) / ({T + 1}, {self.goal_dim}), "
-                             f"got {obs.shape} / {achieved_goal.shape}")
+            raise ValueError(f"obs/achieved_goal must be ({T + 1}, {self.obs_dim}) / ({T + 1}, "
+                             f"{self.goal_dim}), got {obs.shape} / {achieved_goal.shape}")
+        if self.images is None and images is not None:
+            raise ValueError("images given, but the buffer was built without image_shape")
+        if self.images is not None and (images is None or np.shape(images) != (T + 1, *self.images.shape[2:])):
+            raise ValueError(f"images must be {(T + 1, *self.images.shape[2:])} uint8")
         goal = np.broadcast_to(np.asarray(goal, np.float32), (T, self.goal_dim))  # (G,) or (T, G) -> (T, G)
-        e = self.n_episodes % self.n_slots
+        e = self.n_episodes % self.n_slots  # checked first: a rejected episode overwrites nothing
         self.obs[e, :T + 1], self.achieved_goal[e, :T + 1] = obs, achieved_goal
         self.action[e, :T], self.goal[e, :T] = action, goal
         self.terminated[e] = 0.0
         if terminated is not None:
             self.terminated[e, :T] = np.asarray(terminated, np.float32).reshape(T)
-        if self.images is None and images is not None:
-            raise ValueError("images given, but the buffer was built without image_shape")
         if self.images is not None:
-            if images is None or np.shape(images) != (T + 1, *self.images.shape[2:]):
-                raise ValueError(f"images must be ({T + 1}, {', '.join(map(str, self.images.shape[2:]))}) uint8")
             self.images[e, :T + 1] = images
         self.length[e] = T
         self.n_episodes += 1
@@ -356,10 +334,10 @@ class HERBuffer:
         is_future = u >= f_roll + f_env
         if is_env.any():
             goal[is_env] = self.env_goal_sampler(int(is_env.sum()), rng)
-        t_future = t + 1 + np.floor(rng.random(batch_size) * (self.length[e] - t)).astype(np.int64)  # in [t+1, T]
-        goal[is_future] = self.achieved_goal[e[is_future], t_future[is_future]]
-        # Reward of the relabelled goal, from the achieved goal of s_{t+1}
-        reward = np.asarray(self.reward_fn(self.achieved_goal[e, t + 1], goal), np.float32).reshape(batch_size)
+        t_future = t + 1 + np.floor(rng.random(batch_size) * (self.length[e] - t)).astype(np.int64)
+        goal[is_future] = self.achieved_goal[e[is_future], t_future[is_future]]  # t_future in [t+1, T]
+        reward = self.reward_fn(self.achieved_goal[e, t + 1], goal)  # of the relabelled goal at s_{t+1}
+        reward = np.asarray(reward, np.float32).reshape(batch_size)
         return dict(obs=self.obs[e, t], action=self.action[e, t], reward=reward,
                     next_obs=self.obs[e, t + 1], goal=goal, done=self.terminated[e, t])
 
@@ -388,13 +366,10 @@ ORACLE_GOALS = ("object", "state")
 
 
 def oracle_goal_index(env, goal="object"):
-    """Which part of the env's goal vector the Oracle is given and rewarded on.
-
-    "state": all of it, s_g = [hand, object], reward -||s - s_g||. "object": only the object part
-    (env.object_index), reward -||object - object_g||, the quantity Table 1 scores. With the hand
-    in the goal, the Oracle tends to settle in the hand-only optimum on pusher and pick-and-place;
-    the reacher's goal is its object, so both are equal there.
-    """
+    """Which part of the env's goal vector the Oracle is given and rewarded on: "state", all of it
+    (s_g = [hand, object], reward -||s - s_g||); "object", env.object_index only (reward
+    -||object - object_g||, what Table 1 scores). With the hand in the goal the Oracle tends to settle
+    in the hand-only optimum on pusher and pick-and-place; the reacher's goal is its object (both equal)."""
     if goal not in ORACLE_GOALS:
         raise ValueError(f"oracle goal must be one of {', '.join(ORACLE_GOALS)}; got {goal!r}")
     return env.object_index if goal == "object" else np.arange(env.goal_dim)

@@ -2,19 +2,19 @@
 
 The paper's three tasks (Visual Reacher, Visual Pusher, Visual Pick-and-Place) as MuJoCo scenes
 written as MJCF strings, each with one fixed camera rendered off-screen by `mujoco.Renderer` to
-84x84 uint8 images, behind a Gymnasium-style goal-env API (`make`, reset, step, compute_reward).
-Also: the exact validity of a state (`violations`, `is_valid`: the judge of whether imagined goals
-are physically valid), the world->pixel camera matrix (`camera_matrix`, for the p3-VAE's fixed
-physics layer), scripted state-based controllers and random-exploration data (`collect`). Every
-scene constant is typed once, in `SCENE`; physics.py reads them from there.
+84x84 uint8 images, behind a Gymnasium-style goal-env API (`make`, reset, step, compute_reward);
+with the exact validity of a state (`violations`, `is_valid`: the judge of whether imagined goals
+are physically valid), the world->pixel `camera_matrix` (for the p3-VAE's fixed physics layer)
+and the exploration data (`collect`, driven partly by physics.py's scripted controller, passed in
+so that this module needs no torch). Every scene constant is typed once, in `SCENE`.
 
-Control (all envs): at each control step (dt = 0.04 s) the servo targets are set from the CURRENT
-state, target = clip(position + a * step, box) (reacher: joint angles; pusher: hand xy; pickplace:
-hand xyz and the finger opening), and held for the frame_skip simulation steps. The servos are
-critically damped position actuators that settle within the step, so the dynamics are Markov in
-the positions-only state. The puck is quasi-static (viscous damping + Coulomb friction on its
-slide joints, frictionless hand contact); the cube is dynamic (gravity, friction, falls when
-released). Grasping is plain MuJoCo contact with friction (elliptic cone), no welds.
+Control (all envs): each control step (dt = 0.04 s) sets the servo targets from the CURRENT state,
+target = clip(position + a * step, box) (reacher: joint angles; pusher: hand xy; pickplace: hand
+xyz and the finger opening), held for the frame_skip simulation steps. The servos are critically
+damped position actuators that settle within the step, so the dynamics are Markov in the
+positions-only state. The puck is quasi-static (viscous damping + Coulomb friction on its slide
+joints, frictionless hand contact); the cube is dynamic (gravity, friction, falls when released).
+Grasping is plain MuJoCo contact with friction (elliptic cone), no welds.
 
 References (numbers only, no code):
 - The paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
@@ -24,7 +24,6 @@ References (numbers only, no code):
 - Gymnasium `Reacher-v5` (reacher.xml): a 2-link planar arm of ~0.1 m links, 50-step episodes.
 - MuJoCo documentation: position actuators, `gravcomp`, `mujoco.Renderer`.
 """
-import argparse
 import math
 import os
 import sys
@@ -48,17 +47,13 @@ SCENE = {
         dt=0.04, sim_timestep=0.004, max_episode_steps=50,  # 10 sim steps a control step; 50 as Reacher-v5
         state_names=("q1", "q2", "tip_x", "tip_y"), goal_names=("tip_x", "tip_y"), goal_index=(2, 3),
         action_dim=2, object_index=(0, 1),  # the object part of the goal vector (here the fingertip itself)
-        # Gymnasium Reacher-v5 uses links of 0.1 m and 0.11 m (to the fingertip); we take 0.12 / 0.10
-        # so the elbow is visibly off-centre and the reachable annulus has a hole (r >= 0.07 m).
-        link_lengths=(0.12, 0.10),
-        # Gymnasium: shoulder unlimited, elbow +-3.0 rad. We limit both so joint limits matter
-        # (paper Sec. 4.5: "joint limits, kinematic chains").
-        joint_range=((-2.4, 2.4), (-2.5, 2.5)),
+        # Gymnasium Reacher-v5: links of 0.1 m and 0.11 m (to the fingertip), shoulder unlimited, elbow
+        # +-3.0 rad. Here 0.12 / 0.10 m (elbow visibly off-centre; the reachable annulus has a hole,
+        # r >= 0.07 m), both limited so joint limits matter (Sec. 4.5: "joint limits, kinematic chains").
+        link_lengths=(0.12, 0.10), joint_range=((-2.4, 2.4), (-2.5, 2.5)),
         max_joint_step=0.15,  # rad per control step at |a| = 1 (joint target = clip(q + a * step))
-        base_xy=(0.0, 0.0), arm_z=0.02,  # arm_z: height of the arm plane above the floor
-        fingertip_radius=0.015, link_radius=0.012,
-        fingertip_tol=0.005,  # |tip - FK(q)| allowed by validity
-        joint_tol=0.002,  # rad a simulated joint may pass its (soft) limit and still count as valid
+        base_xy=(0.0, 0.0), arm_z=0.02, fingertip_radius=0.015, link_radius=0.012,  # arm_z: arm plane height
+        fingertip_tol=0.005, joint_tol=0.002,  # validity: |tip - FK(q)| (m), joint past its soft limit (rad)
         # Servos (all envs): position actuators, kp = m w^2, kv = 2 m w (critically damped, m the
         # effective inertia), target fixed over the control step; w * dt = 8 (6 for 150 rad/s).
         servo_omega=200.0, success_threshold=0.02,
@@ -72,23 +67,18 @@ SCENE = {
         # Hand target = clip(hand + hand_step * a, hand_low, hand_high): the puck-goal box grown by
         # hand_radius + puck_radius, so the hand can get behind a puck anywhere in it.
         hand_low=(-0.25, 0.45), hand_high=(0.25, 0.75),
-        # Inner faces of the low walls around the table: the puck CENTRE stays in
-        # [table_low + puck_radius, table_high - puck_radius].
-        table_low=(-0.3, 0.4), table_high=(0.3, 0.8),
-        # Puck goals span 0.4 x 0.2 m: multiworld sawyer_push_nips puck box.
-        puck_goal_low=(-0.2, 0.5), puck_goal_high=(0.2, 0.7),
+        table_low=(-0.3, 0.4), table_high=(0.3, 0.8),  # inner wall faces: the puck CENTRE stays r inside
+        puck_goal_low=(-0.2, 0.5), puck_goal_high=(0.2, 0.7),  # 0.4 x 0.2 m: multiworld sawyer_push_nips
         hand_radius=0.02,  # multiworld: end effector 0.015 m
         puck_radius=0.03,  # multiworld: 0.04 m; smaller here so pushes around it fit the table
-        # Coulomb coefficient of the puck's sliding friction on the table; it is applied as a
-        # frictionloss mu * m * g on the puck's x/y slide joints, plus a viscous damping
-        # (puck_damping, N s/m) that makes the puck quasi-static: it stops within one control step.
+        # Sliding friction mu of the puck on the table, a frictionloss mu m g on its x/y slide joints,
+        # plus viscous damping (N s/m): the puck is quasi-static, it stops within one control step.
         puck_friction=0.5, puck_mass=0.05, puck_damping=10.0,
         gravity=9.81,  # (m/s^2) only enters through the frictionloss mu * m * g
         puck_height=0.03,  # the puck is a cylinder; hand and puck touch at z = puck_height / 2
         table_z=0.0, wall_height=0.03, hand_mass=0.1,
         servo_omega=150.0, servo_force=20.0,  # hand servo natural frequency (rad/s), force limit (N)
-        contact_tol=0.002,  # soft-contact penetration allowed by validity (m)
-        box_tol=0.001,  # servo overshoot past the hand box allowed by validity (m)
+        contact_tol=0.002, box_tol=0.001,  # validity (m): contact penetration, servo overshoot of the box
         success_threshold=0.05,
     ),
     "pickplace": dict(
@@ -101,21 +91,18 @@ SCENE = {
         # hand box (-0.2, 0.55, 0.05)..(0.2, 0.75, 0.3), narrowed in x to fit one oblique view and
         # lowered so the pads can reach a cube lying on the table (pad bottom 5 mm above it).
         hand_low=(-0.15, 0.5, 0.03), hand_high=(0.15, 0.7, 0.25),
-        # Inner faces of low walls around the table (a cube squeezed out of a closing grasp can
-        # shoot off): the cube centre stays in [table_low + cube_half, table_high - cube_half].
-        table_low=(-0.25, 0.4), table_high=(0.25, 0.8),
-        # The walls one sees are wall_height high. A cube dropped from the hand box while the hand
-        # moves can fly over them and then fall forever (the floor is only a backdrop), so the walls
-        # collide up to a lid at enclosure_height, in geom group 3, which mujoco.Renderer does not draw.
-        wall_height=0.04, enclosure_height=0.4, table_z=0.0,
+        # Inner wall faces: the cube centre stays cube_half inside (a cube squeezed out of a closing
+        # grasp can shoot off). The walls one sees are wall_height high; a cube dropped while the hand
+        # moves can fly over them and fall forever (the floor is a backdrop), so they collide up to a
+        # lid at enclosure_height, in geom group 3, which mujoco.Renderer does not draw.
+        table_low=(-0.25, 0.4), table_high=(0.25, 0.8), wall_height=0.04, enclosure_height=0.4, table_z=0.0,
         cube_half=0.02,  # multiworld pick-and-place: the object rests at z = 0.02
         cube_mass=0.064,  # 0.04 m cube of density 1000 kg/m^3
         cube_friction=1.0,  # sliding friction coefficient of cube-table and cube-pad contacts
-        # Opening = distance between the finger inner faces (the fingers move symmetrically).
-        # a[3] changes the opening target: target = clip(grip + grip_step * a[3], grip_range), so a
-        # closed grasp squeezes only while a[3] < 0 (force = servo stiffness * gap, <= grip_force).
-        grip_range=(0.0, 0.08), grip_step=0.02,
-        grip_force=10.0,  # finger actuator force limit (N)
+        # Opening = distance between the finger inner faces (the fingers move symmetrically); its
+        # target = clip(grip + grip_step * a[3], grip_range), so a closed grasp squeezes only while
+        # a[3] < 0 (force = servo stiffness * gap, <= grip_force, the finger force limit in N).
+        grip_range=(0.0, 0.08), grip_step=0.02, grip_force=10.0,
         pad_half=(0.006, 0.015, 0.025),  # finger pad box half sizes (x: thickness, y, z)
         palm_half=(0.058, 0.018, 0.01),  # palm box, directly above the pads
         # Cube centre z - hand z when grasped: the cube is held 1 cm below the pad centre, so its
@@ -125,8 +112,7 @@ SCENE = {
         # within hold_tol per axis and |grip - 2 cube_half| <= grip_hold_tol.
         hold_tol=(0.005, 0.015, 0.015), grip_hold_tol=0.005,
         rest_tol=0.004,  # cube z <= table_z + cube_half + rest_tol counts as resting on the table
-        contact_tol=0.002,  # soft-contact penetration allowed by validity (m)
-        box_tol=0.001,  # overshoot past the hand box / grip range allowed by validity (m)
+        contact_tol=0.002, box_tol=0.001,  # validity (m): soft-contact penetration, overshoot of box / range
         cube_goal_low=(-0.12, 0.52, 0.02), cube_goal_high=(0.12, 0.68, 0.2),
         cube_air_z=(0.05, 0.2),  # z range of the cube in in-air goals
         air_goal_fraction=0.5,  # share of goals with the cube held in the air (multiworld: 0.75)
@@ -183,158 +169,13 @@ def _walls(s, name, half_z, attrs):
                      for i, (p, sz) in enumerate(boxes))
 
 
-# MJCF scenes (every number comes from SCENE) -------------------------------------------------------
-def _reacher_xml(s):
-    (l1, l2), ((lo1, hi1), (lo2, hi2)), (bx, by) = s["link_lengths"], s["joint_range"], s["base_xy"]
-    z, r = s["arm_z"], s["link_radius"]
-    return f"""
-<mujoco model="reacher">
-  <compiler angle="radian"/>
-  <option timestep="{s['sim_timestep']}" integrator="implicitfast"/>{_VISUAL}
-  <default>
-    <geom contype="0" conaffinity="0"/>
-    <joint solreflimit="{2 * s['sim_timestep']} 1" solimplimit="0.95 0.99 0.001"/>
-  </default>
-  <worldbody>
-    <light directional="true" pos="0 0 1" dir="0 0 -1" diffuse="0.35 0.35 0.35"/>
-    <camera name="cam" pos="{bx} {by} 0.6" xyaxes="1 0 0 0 1 0" fovy="45"/>
-    <geom name="floor" type="plane" pos="{bx} {by} 0" size="0.5 0.5 0.5" rgba="{_TABLE}"/>
-    <geom name="base" type="cylinder" pos="{bx} {by} {z / 2}" size="{1.6 * r} {z / 2}" rgba="0.2 0.2 0.2 1"/>
-    <body name="link1" pos="{bx} {by} {z}">
-      <joint name="shoulder" type="hinge" axis="0 0 1" range="{lo1} {hi1}" limited="true" armature="0.002"/>
-      <geom type="capsule" fromto="0 0 0 {l1} 0 0" size="{r}" mass="0.05" rgba="{_RED}"/>
-      <body name="link2" pos="{l1} 0 0">
-        <joint name="elbow" type="hinge" axis="0 0 1" range="{lo2} {hi2}" limited="true" armature="0.002"/>
-        <geom type="capsule" fromto="0 0 0 {l2} 0 0" size="{r}" mass="0.04" rgba="{_BLUE}"/>
-        <geom name="fingertip" type="sphere" pos="{l2} 0 0" size="{s['fingertip_radius']}" mass="0.01" rgba="{_GREEN}"/>
-        <site name="tip" pos="{l2} 0 0"/>
-      </body>
-    </body>
-  </worldbody>
-  <actuator>
-    <position name="shoulder" joint="shoulder" kp="1" ctrlrange="{lo1} {hi1}"/>
-    <position name="elbow" joint="elbow" kp="1" ctrlrange="{lo2} {hi2}"/>
-  </actuator>
-</mujoco>"""
-
-
-def _pusher_xml(s):
-    (tx0, ty0), (tx1, ty1) = s["table_low"], s["table_high"]
-    cx, cy = (tx0 + tx1) / 2, (ty0 + ty1) / 2
-    hx, hy = (tx1 - tx0) / 2, (ty1 - ty0) / 2
-    zc = s["puck_height"] / 2  # hand and puck collision spheres are centred at this height
-    rh, rp, m = s["hand_radius"], s["puck_radius"], s["puck_mass"]
-    drag = f'damping="{s["puck_damping"]}" frictionloss="{s["puck_friction"] * m * s["gravity"]}"'
-    walls = _walls(s, "wall", s["wall_height"] / 2, f'contype="2" rgba="{_WALL}"')
-    # Contacts: puck (contype 1, conaffinity 3) touches the hand (1) and the walls (2); the hand
-    # never touches the walls. condim 1 = frictionless hand-puck contact (the puck is pushed
-    # along the line of centres); sliding friction on the table is the joints' frictionloss.
-    return f"""
-<mujoco model="pusher">
-  <!-- Euler: the servo damping is explicit, so the contact solver and the integrator agree (with
-       implicitfast's implicit servo damping a grasped cube slips ~1 mm per step) -->
-  <option timestep="{s['sim_timestep']}" integrator="Euler"/>{_VISUAL}
-  <default><geom contype="0" conaffinity="0" condim="1" solref="{2 * s['sim_timestep']} 1"/></default>
-  <worldbody>
-    <light directional="true" pos="0 0 1" dir="0 0 -1" diffuse="0.35 0.35 0.35"/>
-    <camera name="cam" pos="{cx} {cy} 0.8" xyaxes="1 0 0 0 1 0" fovy="45"/>
-    <geom name="floor" type="plane" pos="{cx} {cy} -0.001" size="1 1 1" rgba="{_FLOOR}"/>
-    <geom name="table" type="box" pos="{cx} {cy} -0.0005" size="{hx} {hy} 0.0005" rgba="{_TABLE}"/>
-{walls}
-    <body name="hand">
-      <joint name="hand_x" type="slide" axis="1 0 0"/>
-      <joint name="hand_y" type="slide" axis="0 1 0"/>
-      <geom name="hand" type="sphere" pos="0 0 {zc}" size="{rh}" mass="{s['hand_mass']}" contype="1" group="3"/>
-      <geom type="cylinder" pos="0 0 {2 * zc}" size="{rh} {2 * zc}" mass="0" rgba="{_BLUE}"/>
-    </body>
-    <body name="puck">
-      <joint name="puck_x" type="slide" axis="1 0 0" {drag}/>
-      <joint name="puck_y" type="slide" axis="0 1 0" {drag}/>
-      <geom name="puck" type="sphere" pos="0 0 {zc}" size="{rp}" mass="{m}" contype="1" conaffinity="3" group="3"/>
-      <geom type="cylinder" pos="0 0 {zc}" size="{rp} {zc}" mass="0" rgba="{_RED}"/>
-    </body>
-  </worldbody>
-  <actuator>
-    <position name="hand_x" joint="hand_x" kp="1" forcerange="-{s['servo_force']} {s['servo_force']}"/>
-    <position name="hand_y" joint="hand_y" kp="1" forcerange="-{s['servo_force']} {s['servo_force']}"/>
-  </actuator>
-</mujoco>"""
-
-
-def _pickplace_xml(s):
-    (tx0, ty0), (tx1, ty1) = s["table_low"], s["table_high"]
-    cx, cy = (tx0 + tx1) / 2, (ty0 + ty1) / 2
-    (px, py, pz), (mx, my, mz) = s["pad_half"], s["palm_half"]
-    h, mu, gmax = s["cube_half"], s["cube_friction"], s["grip_range"][1]
-    fr, ff = s["servo_force"], s["grip_force"]
-    hx, hy, eh, t = (tx1 - tx0) / 2, (ty1 - ty0) / 2, s["enclosure_height"] / 2, 0.01
-    cam_pos, cam_target = (0.0, cy - 0.66, 0.54), (0.0, cy + 0.02, 0.14)
-    # Contacts: pads and palm (contype 1) touch the cube (conaffinity 3); table and walls
-    # (contype 2) touch only the cube (the hand box keeps the pads 5 mm above the table).
-    friction = f'condim="3" friction="{mu} 0.005 0.0001"'
-    contact = f'contype="1" conaffinity="1" {friction}'
-    walls = "\n".join([
-        _walls(s, "wall", s["wall_height"] / 2, f'rgba="{_WALL}"'),  # drawn, no contacts
-        _walls(s, "enclosure", eh, f'contype="2" {friction} group="3"'),  # collide with the cube, not drawn
-        f'    <geom name="lid" type="box" pos="{cx} {cy} {2 * eh + t}" size="{hx + 2 * t} {hy + 2 * t} {t}" '
-        f'contype="2" {friction} group="3"/>'])
-    return f"""
-<mujoco model="pickplace">
-  <!-- Euler (see pusher); elliptic friction cone and impratio 10 as MuJoCo advises for grasping -->
-  <option timestep="{s['sim_timestep']}" integrator="Euler" gravity="0 0 -{s['gravity']}" cone="elliptic" impratio="10"/>{_VISUAL}
-  <default>
-    <geom contype="0" conaffinity="0" solref="{2 * s['sim_timestep']} 1" solimp="0.95 0.99 0.001"/>
-    <joint solreflimit="{2 * s['sim_timestep']} 1" solimplimit="0.95 0.99 0.001"/>
-  </default>
-  <worldbody>
-    <light directional="true" pos="0 0 1" dir="0.2 0.5 -1" diffuse="0.35 0.35 0.35"/>
-    <camera name="cam" pos="{_f(cam_pos)}" xyaxes="{_look_at(cam_pos, cam_target)}" fovy="42"/>
-    <geom name="floor" type="plane" pos="0 {cy} -0.3" size="20 20 20" rgba="{_FLOOR}"/>
-    <geom name="table" type="box" pos="{cx} {cy} -0.05" size="{hx + 2 * t} {hy + 2 * t} 0.05" contype="2" {friction} rgba="{_TABLE}"/>
-{walls}
-    <body name="hand" gravcomp="1">
-      <joint name="hand_x" type="slide" axis="1 0 0"/>
-      <joint name="hand_y" type="slide" axis="0 1 0"/>
-      <joint name="hand_z" type="slide" axis="0 0 1"/>
-      <geom name="palm" type="box" pos="0 0 {pz + mz}" size="{mx} {my} {mz}" mass="{s['hand_mass']}" {contact} rgba="{_BLUE}"/>
-      <geom type="cylinder" pos="0 0 {pz + 2 * mz + 0.025}" size="0.012 0.025" mass="0" rgba="{_BLUE}"/>
-      <body name="finger_l" gravcomp="1">
-        <joint name="finger_l" type="slide" axis="1 0 0" range="{-gmax / 2} 0" limited="true"/>
-        <geom name="pad_l" type="box" pos="{-px} 0 0" size="{px} {py} {pz}" mass="0.02" {contact} rgba="{_GREEN}"/>
-      </body>
-      <body name="finger_r" gravcomp="1">
-        <joint name="finger_r" type="slide" axis="1 0 0" range="0 {gmax / 2}" limited="true"/>
-        <geom name="pad_r" type="box" pos="{px} 0 0" size="{px} {py} {pz}" mass="0.02" {contact} rgba="{_YELLOW}"/>
-      </body>
-    </body>
-    <body name="cube">
-      <joint name="cube_x" type="slide" axis="1 0 0"/>
-      <joint name="cube_y" type="slide" axis="0 1 0"/>
-      <joint name="cube_z" type="slide" axis="0 0 1"/>
-      <geom name="cube" type="box" size="{h} {h} {h}" mass="{s['cube_mass']}" contype="1" conaffinity="3" {friction} rgba="{_RED}"/>
-    </body>
-  </worldbody>
-  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
-  <equality><joint joint1="finger_l" joint2="finger_r" polycoef="0 -1 0 0 0" solref="{2 * s['sim_timestep']} 1"/></equality>
-  <tendon><fixed name="opening"><joint joint="finger_r" coef="1"/><joint joint="finger_l" coef="-1"/></fixed></tendon>
-  <actuator>
-    <position name="hand_x" joint="hand_x" kp="1" forcerange="-{fr} {fr}"/>
-    <position name="hand_y" joint="hand_y" kp="1" forcerange="-{fr} {fr}"/>
-    <position name="hand_z" joint="hand_z" kp="1" forcerange="-{fr} {fr}"/>
-    <position name="grip" tendon="opening" kp="1" forcerange="-{ff} {ff}"/>
-  </actuator>
-</mujoco>"""
-
-
 # Base class ---------------------------------------------------------------------------------------
 class GoalEnv:
     """Gymnasium-style goal env on one MuJoCo scene, rendered off-screen to 84x84 uint8 by one
     mujoco.Renderer of the fixed camera "cam" (created on the first frame, freed by close()).
-
-    Subclasses define the scene (`_xml`), the servo box (`_servo_limits`), validity, goals and key
-    points, and where qpos is not simply the state, the state <-> qpos maps (`_coords`,
-    `_write_qpos`, `_read_state`, `_read_velocity`).
-    """
+    Subclasses define the scene (`_xml`: MJCF, every number from SCENE), the servo box
+    (`_servo_limits`), validity, goals, key points and, where qpos is not simply the state, the
+    state <-> qpos maps."""
 
     name = None
 
@@ -342,9 +183,8 @@ class GoalEnv:
         self.scene = s = SCENE[self.name]
         self.action_dim, self.dt, self.max_episode_steps = s["action_dim"], s["dt"], s["max_episode_steps"]
         self.state_dim, self.goal_dim = len(s["state_names"]), len(s["goal_index"])
-        self._goal_index = np.array(s["goal_index"])
-        self.object_index = np.array(s["object_index"])  # goal[object_index]: the object distance's part
-        # the rest of the goal is the hand; the reacher's goal is its fingertip, both at once
+        self._goal_index, self.object_index = np.array(s["goal_index"]), np.array(s["object_index"])
+        # goal[object_index]: the object's part of the goal, the rest the hand's (reacher: the tip, both)
         rest = np.setdiff1d(np.arange(self.goal_dim), self.object_index)
         self._hand_index = rest if len(rest) else self.object_index
         self._servo_box = self._servo_limits()  # (low, high, step) of the servo targets
@@ -353,34 +193,26 @@ class GoalEnv:
         assert abs(self.frame_skip * self.model.opt.timestep - self.dt) < 1e-9
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)  # render(state) / render_goal never touch self.data
-        self._camera = self.model.camera("cam").id
-        self._renderer = None
-        self.rng = np.random.default_rng()
-        self._goal, self._t = None, 0
+        self._camera, self._renderer = self.model.camera("cam").id, None
+        self.rng, self._goal, self._t = np.random.default_rng(), None, 0
         self.set_state(self.nominal_state())
         self._tune_servos()
 
     # -- servos --------------------------------------------------------------------------------
     def _tune_servos(self):
-        """Critically damped position servos: kp = m w^2, kv = 2 m w, m = effective inertia.
-
-        The inertia m is read from the model at the nominal state: M_jj for a joint actuator (the
-        other servos hold their joints), 1 / (g^T M^-1 g) for the gripper's tendon with moment arm
-        g. With w * dt >= 6 a servo settles to ~2% of its step within one control step.
-        """
-        m, d = self.model, self.data
+        """Critically damped position servos: kp = m w^2, kv = 2 m w, m = the effective inertia at
+        the nominal state: M_jj for a joint actuator (the other servos hold their joints), 1 / (g^T
+        M^-1 g) for the gripper's tendon with moment arm g. With w * dt >= 6 a servo settles to ~2%
+        of its step within one control step."""
+        m, d, w = self.model, self.data, self.scene["servo_omega"]
         mujoco.mj_forward(m, d)
-        M = np.zeros((m.nv, m.nv))
+        M, G = np.zeros((m.nv, m.nv)), np.zeros((m.nu, m.nv))
         mujoco.mj_fullM(m, d, M)
-        G = np.zeros((m.nu, m.nv))
         mujoco.mju_sparse2dense(G, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
-        w = self.scene["servo_omega"]
         for i in range(m.nu):
-            if m.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT:
-                j = m.jnt_dofadr[m.actuator_trnid[i, 0]]
-                mass = M[j, j]
-            else:
-                mass = 1.0 / (G[i] @ np.linalg.solve(M, G[i]))
+            joint = m.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT
+            j = m.jnt_dofadr[m.actuator_trnid[i, 0]] if joint else None  # the joint actuator's dof
+            mass = M[j, j] if joint else 1.0 / (G[i] @ np.linalg.solve(M, G[i]))
             kp, kv = mass * w * w, 2.0 * mass * w
             m.actuator_gainprm[i, 0], m.actuator_biasprm[i, :3] = kp, (0.0, -kp, -kv)
         self.set_state(self.get_state())
@@ -388,19 +220,17 @@ class GoalEnv:
     # -- rendering -----------------------------------------------------------------------------
     def render(self, state=None):
         """(84, 84, 3) uint8 image of the running episode, or of `state` (episode untouched)."""
-        d = self.data
+        d = self.data if state is None else self._scratch
         if state is not None:
-            d = self._scratch
             self._write(d, self._vector(state, self.state_dim, "state"))
         if self._renderer is None:
             try:
                 self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
             except Exception as e:  # no usable OpenGL: say how to get one
-                raise RuntimeError(
-                    f"cannot create an off-screen OpenGL context for mujoco's renderer (MUJOCO_GL="
-                    f"{os.environ.get('MUJOCO_GL')!r}): {e}. Use MUJOCO_GL=egl (Debian packages libegl1 "
-                    f"and libgl1-mesa-dri) or MUJOCO_GL=osmesa (package libosmesa6); set it before "
-                    f"importing mujoco.") from e
+                raise RuntimeError(f"cannot create an off-screen OpenGL context for mujoco's renderer "
+                                   f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {e}. Use MUJOCO_GL=egl "
+                                   f"(Debian packages libegl1 and libgl1-mesa-dri) or MUJOCO_GL=osmesa "
+                                   f"(package libosmesa6); set it before importing mujoco.") from e
         self._renderer.update_scene(d, camera=self._camera)
         return self._renderer.render()
 
@@ -435,18 +265,9 @@ class GoalEnv:
     def _write_qpos(self, d, state):
         d.qpos[:] = state[:self.model.nq]
 
-    def _read_state(self, d):
-        return self._coords(d.qpos).astype(np.float32)
-
-    def _read_velocity(self, d):
-        return self._coords(d.qvel).astype(np.float32)
-
-    def _actuated(self, d):
-        return self._coords(d.qpos)[:self.action_dim]
-
     def _hold(self, d):
         """Servo targets that keep the configuration where it is."""
-        d.ctrl[:] = self._actuated(d)
+        d.ctrl[:] = self._coords(d.qpos)[:self.action_dim]
 
     def _vector(self, x, n, what, dtype=np.float64):
         """x as an (n,) array of dtype; a ValueError naming `what` for any other shape."""
@@ -466,84 +287,76 @@ class GoalEnv:
         self._write(self.data, self._vector(state, self.state_dim, "state"))
 
     def get_state(self):
-        return self._read_state(self.data)
+        return self._coords(self.data.qpos).astype(np.float32)
 
     def state_velocity(self):
         """d(state)/dt from the simulator's qvel, in the state layout."""
-        return self._read_velocity(self.data)
+        return self._coords(self.data.qvel).astype(np.float32)
 
     # -- episode -------------------------------------------------------------------------------
     def reset(self, seed=None, goal=None, render=True, explore=False):
-        """Nominal reset (multiworld's fixed reset plus a little noise); explore=True starts from
-        an exploration start instead (collect's: a random valid configuration, half of the time
-        with the hand next to the object), which a share of every method's training episodes use
+        """Nominal reset (multiworld's fixed reset plus a little noise), or with explore=True from
+        collect's exploration start (a random valid configuration, half of the time with the hand
+        next to the object), which a share of every method's training episodes use
         (pirig.Config.explore_starts); evaluation episodes always start nominal."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.set_state(_exploration_start(self, self.rng) if explore else self._initial_state(self.rng))
-        if goal is None:
-            goal = self.sample_goal(self.rng)
-        self._goal = self._vector(goal, self.goal_dim, "goal", np.float32).copy()
-        self._t = 0
-        obs = self._observe(render)
-        return obs, self._info(obs)
-
-    def _check_action(self, action):
-        a = np.asarray(action, dtype=np.float64)
-        # math.isfinite over the few Python floats: cheaper than np.isfinite(a).all() at this size
-        if a.shape != (self.action_dim,) or not all(map(math.isfinite, a.tolist())):
-            raise ValueError(f"{self.name}: action must be a finite array of shape ({self.action_dim},) "
-                             f"in [-1, 1]; got shape {a.shape} with values {np.asarray(action).ravel()[:8]}")
-        return np.minimum(np.maximum(a, -1.0), 1.0)  # out-of-range actions are clipped
+        goal = self.sample_goal(self.rng) if goal is None else goal
+        self._goal, self._t = self._vector(goal, self.goal_dim, "goal", np.float32).copy(), 0
+        return self._observe(render)
 
     def _advance(self, a):
         """One control step: servo targets = actuated coordinates + a * step, clipped to their box
         (position control from the current state), then frame_skip sim steps."""
         d, (lo, hi, step) = self.data, self._servo_box
-        d.ctrl[:] = np.minimum(np.maximum(self._actuated(d) + a * step, lo), hi)
+        d.ctrl[:] = np.minimum(np.maximum(self._coords(d.qpos)[:self.action_dim] + a * step, lo), hi)
         mujoco.mj_step(self.model, d, nstep=self.frame_skip)
-        mujoco.mj_kinematics(self.model, d)  # mj_step leaves poses one sub-step stale; images need the new ones
+        mujoco.mj_kinematics(self.model, d)  # mj_step leaves poses one sub-step stale; images need these
 
     def step(self, action, render=True):
         """Gymnasium-style step; render=False leaves obs["image"] None (the state-based Oracle)."""
         if self._goal is None:
             raise RuntimeError("call reset() before step()")
-        self._advance(self._check_action(action))
+        a = np.asarray(action, dtype=np.float64)
+        # math.isfinite over the few Python floats: cheaper than np.isfinite(a).all() at this size
+        if a.shape != (self.action_dim,) or not all(map(math.isfinite, a.tolist())):
+            raise ValueError(f"{self.name}: action must be a finite array of shape ({self.action_dim},) "
+                             f"in [-1, 1]; got shape {a.shape} with values {np.asarray(action).ravel()[:8]}")
+        self._advance(np.minimum(np.maximum(a, -1.0), 1.0))  # out-of-range actions are clipped
         self._t += 1
-        obs = self._observe(render)
-        info = self._info(obs)
+        obs, info = self._observe(render)
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"]))
         truncated = self._t >= self.max_episode_steps  # a time limit, not a terminal state
         return obs, reward, False, truncated, info
 
     def _observe(self, render=True):
+        """(obs, info) of the current state."""
         state = self.get_state()
-        return {"image": self.render() if render else None, "state": state,
-                "achieved_goal": state[self._goal_index], "desired_goal": self._goal.copy()}
+        obs = {"image": self.render() if render else None, "state": state,
+               "achieved_goal": state[self._goal_index], "desired_goal": self._goal.copy()}
+        obj, hand = self._distances(obs["achieved_goal"], obs["desired_goal"])
+        return obs, {"object_distance": float(obj), "hand_distance": float(hand),
+                     "success": bool(obj < self.scene["success_threshold"])}
 
     def _distances(self, ag, dg):
         """(object distance, hand distance) of an achieved goal from a desired one."""
         d = ag - dg
         return _norm(d[self.object_index]), _norm(d[self._hand_index])
 
-    def _info(self, obs):
-        obj, hand = self._distances(obs["achieved_goal"], obs["desired_goal"])
-        return {"object_distance": float(obj), "hand_distance": float(hand),
-                "success": bool(obj < self.scene["success_threshold"])}
-
     def compute_reward(self, achieved_goal, desired_goal, info=None):
         """-||achieved_goal - desired_goal||_2 over the last axis (step reward and Oracle reward)."""
         d = np.asarray(achieved_goal) - np.asarray(desired_goal)
-        if d.ndim == 1:  # one goal (the step reward): a float, without np.linalg.norm's overhead
-            return -_norm(d)
-        return -np.linalg.norm(d, axis=-1)
+        # one goal (the step reward): a float, without np.linalg.norm's overhead
+        return -_norm(d) if d.ndim == 1 else -np.linalg.norm(d, axis=-1)
 
     # -- validity, goals, key points -----------------------------------------------------------
     def violations(self, state):
         """{name: magnitude >= 0 (m or rad)}; floats for a (S,) state, (N,) arrays for (N, S)."""
         s = np.asarray(state, dtype=np.float64)
         if s.shape[-1] != self.state_dim or s.ndim not in (1, 2):
-            raise ValueError(f"{self.name}: state must be (S,) or (N, S) with S = {self.state_dim}, got {s.shape}")
+            raise ValueError(f"{self.name}: state must be (S,) or (N, S) with S = {self.state_dim}, "
+                             f"got {s.shape}")
         v = self._violations(np.atleast_2d(s))
         return {k: float(x[0]) for k, x in v.items()} if s.ndim == 1 else v
 
@@ -576,21 +389,52 @@ def _norm(v):
     return math.sqrt(float(v @ v))
 
 
-def _box_excess(p, low, high):
-    """Euclidean distance from points p (N, D) to the box [low, high]."""
-    return np.linalg.norm(np.maximum(0.0, np.maximum(np.asarray(low) - p, p - np.asarray(high))), axis=-1)
+def _box_excess(p, low, high, tol):
+    """Euclidean distance from points p (N, D) to the box [low, high] beyond tol (0 if less)."""
+    dist = np.linalg.norm(np.maximum(0.0, np.maximum(np.asarray(low) - p, p - np.asarray(high))), axis=-1)
+    return np.maximum(0.0, dist - tol)
 
 
-def _box_overlap(c1, h1, c2, h2):
-    """Penetration depth of axis-aligned boxes (centres c (N, 3), half sizes h): the smallest
-    per-axis overlap, 0 when they do not intersect."""
-    return np.maximum(0.0, np.min(np.asarray(h1) + np.asarray(h2) - np.abs(c1 - c2), axis=-1))
+def _box_overlap(c1, h1, c2, h2, tol):
+    """Penetration depth of axis-aligned boxes (centres c (N, 3), half sizes h), the smallest
+    per-axis overlap, beyond tol (0 if less, or if they do not intersect)."""
+    return np.maximum(0.0, np.min(np.asarray(h1) + np.asarray(h2) - np.abs(c1 - c2), axis=-1) - tol)
 
 
 # Reacher: 2-link planar arm with joint limits; goal = fingertip xy. -------------------------------
 class Reacher(GoalEnv):
     name = "reacher"
-    _xml = staticmethod(_reacher_xml)
+
+    def _xml(self, s):
+        (l1, l2), ((lo1, hi1), (lo2, hi2)), (bx, by) = s["link_lengths"], s["joint_range"], s["base_xy"]
+        z, r, rt, ts = s["arm_z"], s["link_radius"], s["fingertip_radius"], s["sim_timestep"]
+        return f"""
+<mujoco model="reacher">
+  <compiler angle="radian"/>
+  <option timestep="{ts}" integrator="implicitfast"/>{_VISUAL}
+  <default><geom contype="0" conaffinity="0"/>
+    <joint solreflimit="{2 * ts} 1" solimplimit="0.95 0.99 0.001"/></default>
+  <worldbody>
+    <light directional="true" pos="0 0 1" dir="0 0 -1" diffuse="0.35 0.35 0.35"/>
+    <camera name="cam" pos="{bx} {by} 0.6" xyaxes="1 0 0 0 1 0" fovy="45"/>
+    <geom name="floor" type="plane" pos="{bx} {by} 0" size="0.5 0.5 0.5" rgba="{_TABLE}"/>
+    <geom name="base" type="cylinder" pos="{bx} {by} {z / 2}" size="{1.6 * r} {z / 2}" rgba="0.2 0.2 0.2 1"/>
+    <body name="link1" pos="{bx} {by} {z}">
+      <joint name="shoulder" type="hinge" axis="0 0 1" range="{lo1} {hi1}" limited="true" armature="0.002"/>
+      <geom type="capsule" fromto="0 0 0 {l1} 0 0" size="{r}" mass="0.05" rgba="{_RED}"/>
+      <body name="link2" pos="{l1} 0 0">
+        <joint name="elbow" type="hinge" axis="0 0 1" range="{lo2} {hi2}" limited="true" armature="0.002"/>
+        <geom type="capsule" fromto="0 0 0 {l2} 0 0" size="{r}" mass="0.04" rgba="{_BLUE}"/>
+        <geom name="fingertip" type="sphere" pos="{l2} 0 0" size="{rt}" mass="0.01" rgba="{_GREEN}"/>
+        <site name="tip" pos="{l2} 0 0"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="shoulder" joint="shoulder" kp="1" ctrlrange="{lo1} {hi1}"/>
+    <position name="elbow" joint="elbow" kp="1" ctrlrange="{lo2} {hi2}"/>
+  </actuator>
+</mujoco>"""
 
     def fk(self, q):
         """Forward kinematics: q (N, 2) -> elbow (N, 2), tip (N, 2) world xy."""
@@ -628,24 +472,22 @@ class Reacher(GoalEnv):
     def _hold(self, d):
         d.ctrl[:] = np.clip(d.qpos[:2], *np.array(self.scene["joint_range"]).T)
 
-    def _read_state(self, d):
-        return np.concatenate([d.qpos[:2], d.site_xpos[0, :2]]).astype(np.float32)  # site 0 = "tip"
+    def get_state(self):
+        return np.append(self.data.qpos[:2], self.data.site_xpos[0, :2]).astype(np.float32)  # site 0: tip
 
-    def _read_velocity(self, d):
-        (l1, l2), (q1, q2), (w1, w2) = self.scene["link_lengths"], d.qpos[:2], d.qvel[:2]
+    def state_velocity(self):
+        (l1, l2), (q1, q2), (w1, w2) = self.scene["link_lengths"], self.data.qpos[:2], self.data.qvel[:2]
         s1, c1, s12, c12 = np.sin(q1), np.cos(q1), np.sin(q1 + q2), np.cos(q1 + q2)
         tip_dot = (-l1 * s1 * w1 - l2 * s12 * (w1 + w2), l1 * c1 * w1 + l2 * c12 * (w1 + w2))
         return np.array([w1, w2, *tip_dot], dtype=np.float32)
 
     def _violations(self, s):
-        (lo1, hi1), (lo2, hi2) = self.scene["joint_range"]
-        tip, tol = self.fk(s[:, :2])[1], self.scene["joint_tol"]
-        return {
-            "shoulder_range": np.maximum(0.0, np.maximum(lo1 - s[:, 0], s[:, 0] - hi1) - tol),
-            "elbow_range": np.maximum(0.0, np.maximum(lo2 - s[:, 1], s[:, 1] - hi2) - tol),
-            # the tip must be where the joint angles put it (so an out-of-reach tip is invalid)
-            "tip_fk": np.maximum(0.0, np.linalg.norm(s[:, 2:4] - tip, axis=-1) - self.scene["fingertip_tol"]),
-        }
+        ((lo1, hi1), (lo2, hi2)), tol = self.scene["joint_range"], self.scene["joint_tol"]
+        tip, tip_tol = self.fk(s[:, :2])[1], self.scene["fingertip_tol"]
+        # the tip must be where the joint angles put it (so an out-of-reach tip is invalid)
+        return {"shoulder_range": np.maximum(0.0, np.maximum(lo1 - s[:, 0], s[:, 0] - hi1) - tol),
+                "elbow_range": np.maximum(0.0, np.maximum(lo2 - s[:, 1], s[:, 1] - hi2) - tol),
+                "tip_fk": np.maximum(0.0, np.linalg.norm(s[:, 2:4] - tip, axis=-1) - tip_tol)}
 
     def sample_state(self, rng):
         return self._state_from_q(rng.uniform(*np.array(self.scene["joint_range"]).T))[0]
@@ -661,8 +503,7 @@ class Reacher(GoalEnv):
 
     def _goal_to_state(self, goal):
         """IK branch with the fewest violations; its FK tip equals the goal when reachable."""
-        sols = self.ik(goal[None])[:, 0]  # (2, 2)
-        states = self._state_from_q(sols)
+        states = self._state_from_q(self.ik(goal[None])[:, 0])  # (2, 4): both branches
         cost = sum(self._violations(states.astype(np.float64)).values())
         return states[int(np.argmin(cost))]
 
@@ -676,7 +517,47 @@ class Reacher(GoalEnv):
 # Pusher: position-controlled hand pushes a quasi-static puck; goal = hand xy + puck xy. -----------
 class Pusher(GoalEnv):
     name = "pusher"
-    _xml = staticmethod(_pusher_xml)
+
+    def _xml(self, s):
+        (tx0, ty0), (tx1, ty1) = s["table_low"], s["table_high"]
+        cx, cy, hx, hy = (tx0 + tx1) / 2, (ty0 + ty1) / 2, (tx1 - tx0) / 2, (ty1 - ty0) / 2
+        zc = s["puck_height"] / 2  # hand and puck collision spheres are centred at this height
+        ball, mh, fr = f'type="sphere" pos="0 0 {zc}"', s["hand_mass"], s["servo_force"]
+        rh, rp, m = s["hand_radius"], s["puck_radius"], s["puck_mass"]
+        drag = f'damping="{s["puck_damping"]}" frictionloss="{s["puck_friction"] * m * s["gravity"]}"'
+        walls = _walls(s, "wall", s["wall_height"] / 2, f'contype="2" rgba="{_WALL}"')
+        # Contacts: puck (contype 1, conaffinity 3) touches the hand (1) and the walls (2); the hand
+        # never touches the walls. condim 1 = frictionless hand-puck contact (the puck is pushed
+        # along the line of centres); sliding friction on the table is the joints' frictionloss.
+        return f"""
+<mujoco model="pusher">
+  <!-- Euler: the servo damping is explicit, so the contact solver and the integrator agree (with
+       implicitfast's implicit servo damping a grasped cube slips ~1 mm per step) -->
+  <option timestep="{s['sim_timestep']}" integrator="Euler"/>{_VISUAL}
+  <default><geom contype="0" conaffinity="0" condim="1" solref="{2 * s['sim_timestep']} 1"/></default>
+  <worldbody>
+    <light directional="true" pos="0 0 1" dir="0 0 -1" diffuse="0.35 0.35 0.35"/>
+    <camera name="cam" pos="{cx} {cy} 0.8" xyaxes="1 0 0 0 1 0" fovy="45"/>
+    <geom name="floor" type="plane" pos="{cx} {cy} -0.001" size="1 1 1" rgba="{_FLOOR}"/>
+    <geom name="table" type="box" pos="{cx} {cy} -0.0005" size="{hx} {hy} 0.0005" rgba="{_TABLE}"/>
+{walls}
+    <body name="hand">
+      <joint name="hand_x" type="slide" axis="1 0 0"/><joint name="hand_y" type="slide" axis="0 1 0"/>
+      <geom name="hand" {ball} size="{rh}" mass="{mh}" contype="1" group="3"/>
+      <geom type="cylinder" pos="0 0 {2 * zc}" size="{rh} {2 * zc}" mass="0" rgba="{_BLUE}"/>
+    </body>
+    <body name="puck">
+      <joint name="puck_x" type="slide" axis="1 0 0" {drag}/>
+      <joint name="puck_y" type="slide" axis="0 1 0" {drag}/>
+      <geom name="puck" {ball} size="{rp}" mass="{m}" contype="1" conaffinity="3" group="3"/>
+      <geom type="cylinder" pos="0 0 {zc}" size="{rp} {zc}" mass="0" rgba="{_RED}"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="hand_x" joint="hand_x" kp="1" forcerange="-{fr} {fr}"/>
+    <position name="hand_y" joint="hand_y" kp="1" forcerange="-{fr} {fr}"/>
+  </actuator>
+</mujoco>"""
 
     def nominal_state(self):
         return np.array([0.0, 0.55, 0.0, 0.65], dtype=np.float32)  # multiworld sawyer_push_nips fixed_reset
@@ -694,11 +575,9 @@ class Pusher(GoalEnv):
     def _violations(self, s):
         sc, tol = self.scene, self.scene["contact_tol"]
         gap = np.linalg.norm(s[:, :2] - s[:, 2:4], axis=-1) - sc["hand_radius"] - sc["puck_radius"]
-        return {
-            "hand_box": np.maximum(0.0, _box_excess(s[:, :2], sc["hand_low"], sc["hand_high"]) - sc["box_tol"]),
-            "puck_table": np.maximum(0.0, _box_excess(s[:, 2:4], *self._puck_box()) - tol),
-            "hand_puck_overlap": np.maximum(0.0, -gap - tol),
-        }
+        return {"hand_box": _box_excess(s[:, :2], sc["hand_low"], sc["hand_high"], sc["box_tol"]),
+                "puck_table": _box_excess(s[:, 2:4], *self._puck_box(), tol),
+                "hand_puck_overlap": np.maximum(0.0, -gap - tol)}
 
     def _sample(self, rng, puck_low, puck_high, margin):
         s = self.scene
@@ -725,12 +604,74 @@ class Pusher(GoalEnv):
 # PickPlace: hand xyz + two-finger gripper and one cube; goal = hand xyz + cube xyz. ---------------
 class PickPlace(GoalEnv):
     name = "pickplace"
-    _xml = staticmethod(_pickplace_xml)
+
+    def _xml(self, s):
+        (tx0, ty0), (tx1, ty1) = s["table_low"], s["table_high"]
+        cx, cy, t, eh = (tx0 + tx1) / 2, (ty0 + ty1) / 2, 0.01, s["enclosure_height"] / 2
+        wx, wy = (tx1 - tx0) / 2 + 2 * t, (ty1 - ty0) / 2 + 2 * t  # half sizes of the table with its walls
+        (px, py, pz), (mx, my, mz) = s["pad_half"], s["palm_half"]
+        h, mu, gmax, g = s["cube_half"], s["cube_friction"], s["grip_range"][1], s["gravity"]
+        fr, ff, ts = s["servo_force"], s["grip_force"], s["sim_timestep"]
+        cam_pos, cam_target = (0.0, cy - 0.66, 0.54), (0.0, cy + 0.02, 0.14)
+        # Contacts: pads and palm (contype 1) touch the cube (conaffinity 3); table and walls
+        # (contype 2) touch only the cube (the hand box keeps the pads 5 mm above the table).
+        friction = f'condim="3" friction="{mu} 0.005 0.0001"'
+        contact, fixed = f'contype="1" conaffinity="1" {friction}', f'contype="2" {friction}'
+        pad, palm = f'size="{px} {py} {pz}" mass="0.02"', f'size="{mx} {my} {mz}" mass="{s["hand_mass"]}"'
+        cube = f'mass="{s["cube_mass"]}" contype="1" conaffinity="3" {friction}'
+        walls = "\n".join([
+            _walls(s, "wall", s["wall_height"] / 2, f'rgba="{_WALL}"'),  # drawn, no contacts
+            _walls(s, "enclosure", eh, f'{fixed} group="3"'),  # collide with the cube, not drawn
+            f'    <geom name="lid" type="box" pos="{cx} {cy} {2 * eh + t}" size="{wx} {wy} {t}" '
+            f'{fixed} group="3"/>'])
+        return f"""
+<mujoco model="pickplace">
+  <!-- Euler (see pusher); elliptic friction cone and impratio 10 as MuJoCo advises for grasping -->
+  <option timestep="{ts}" integrator="Euler" gravity="0 0 -{g}" cone="elliptic" impratio="10"/>{_VISUAL}
+  <default><geom contype="0" conaffinity="0" solref="{2 * ts} 1" solimp="0.95 0.99 0.001"/>
+    <joint solreflimit="{2 * ts} 1" solimplimit="0.95 0.99 0.001"/></default>
+  <worldbody>
+    <light directional="true" pos="0 0 1" dir="0.2 0.5 -1" diffuse="0.35 0.35 0.35"/>
+    <camera name="cam" pos="{_f(cam_pos)}" xyaxes="{_look_at(cam_pos, cam_target)}" fovy="42"/>
+    <geom name="floor" type="plane" pos="0 {cy} -0.3" size="20 20 20" rgba="{_FLOOR}"/>
+    <geom name="table" type="box" pos="{cx} {cy} -0.05" size="{wx} {wy} 0.05" {fixed} rgba="{_TABLE}"/>
+{walls}
+    <body name="hand" gravcomp="1">
+      <joint name="hand_x" type="slide" axis="1 0 0"/><joint name="hand_y" type="slide" axis="0 1 0"/>
+      <joint name="hand_z" type="slide" axis="0 0 1"/>
+      <geom name="palm" type="box" pos="0 0 {pz + mz}" {palm} {contact} rgba="{_BLUE}"/>
+      <geom type="cylinder" pos="0 0 {pz + 2 * mz + 0.025}" size="0.012 0.025" mass="0" rgba="{_BLUE}"/>
+      <body name="finger_l" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="1 0 0" range="{-gmax / 2} 0" limited="true"/>
+        <geom name="pad_l" type="box" pos="{-px} 0 0" {pad} {contact} rgba="{_GREEN}"/>
+      </body>
+      <body name="finger_r" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="1 0 0" range="0 {gmax / 2}" limited="true"/>
+        <geom name="pad_r" type="box" pos="{px} 0 0" {pad} {contact} rgba="{_YELLOW}"/>
+      </body>
+    </body>
+    <body name="cube">
+      <joint name="cube_x" type="slide" axis="1 0 0"/><joint name="cube_y" type="slide" axis="0 1 0"/>
+      <joint name="cube_z" type="slide" axis="0 0 1"/>
+      <geom name="cube" type="box" size="{h} {h} {h}" {cube} rgba="{_RED}"/>
+    </body>
+  </worldbody>
+  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
+  <equality><joint joint1="finger_l" joint2="finger_r" polycoef="0 -1 0 0 0" solref="{2 * ts} 1"/></equality>
+  <tendon>
+    <fixed name="opening"><joint joint="finger_r" coef="1"/><joint joint="finger_l" coef="-1"/></fixed>
+  </tendon>
+  <actuator>
+    <position name="hand_x" joint="hand_x" kp="1" forcerange="-{fr} {fr}"/>
+    <position name="hand_y" joint="hand_y" kp="1" forcerange="-{fr} {fr}"/>
+    <position name="hand_z" joint="hand_z" kp="1" forcerange="-{fr} {fr}"/>
+    <position name="grip" tendon="opening" kp="1" forcerange="-{ff} {ff}"/>
+  </actuator>
+</mujoco>"""
 
     def nominal_state(self):
-        # multiworld SawyerPickAndPlaceEnv: hand reset (0, 0.6, 0.2), object at (0, 0.6, 0.02)
-        s = self.scene
-        return np.array([0.0, 0.6, 0.15, s["grip_range"][1], 0.0, 0.6, s["table_z"] + s["cube_half"]], np.float32)
+        s = self.scene  # multiworld SawyerPickAndPlaceEnv: hand reset (0, 0.6, 0.2), object at (0, 0.6, 0.02)
+        return np.float32([0.0, 0.6, 0.15, s["grip_range"][1], 0.0, 0.6, s["table_z"] + s["cube_half"]])
 
     def _initial_state(self, rng):
         noise = np.concatenate([rng.uniform(-0.01, 0.01, 3), [0.0], rng.uniform(-0.02, 0.02, 2), [0.0]])
@@ -762,16 +703,14 @@ class PickPlace(GoalEnv):
     def _violations(self, s):
         sc, tol = self.scene, self.scene["contact_tol"]
         h, hand, grip, cube = sc["cube_half"], s[:, :3], s[:, 3], s[:, 4:7]
-        v = {
-            "hand_box": np.maximum(0.0, _box_excess(hand, sc["hand_low"], sc["hand_high"]) - sc["box_tol"]),
-            # contact_tol: a cube can press the pads against their (soft) joint limits
-            "grip_range": np.maximum(0.0, _box_excess(grip[:, None], *np.array(sc["grip_range"])[:, None]) - tol),
-            "cube_off_table": np.maximum(0.0, _box_excess(cube[:, :2], np.add(sc["table_low"], h),
-                                                          np.subtract(sc["table_high"], h)) - tol),
-            "cube_below_table": np.maximum(0.0, sc["table_z"] + h - cube[:, 2] - tol),
-        }
+        # grip_range allows contact_tol: a cube can press the pads against their (soft) joint limits
+        v = {"hand_box": _box_excess(hand, sc["hand_low"], sc["hand_high"], sc["box_tol"]),
+             "grip_range": _box_excess(grip[:, None], *np.array(sc["grip_range"])[:, None], tol),
+             "cube_off_table": _box_excess(cube[:, :2], np.add(sc["table_low"], h),
+                                           np.subtract(sc["table_high"], h), tol),
+             "cube_below_table": np.maximum(0.0, sc["table_z"] + h - cube[:, 2] - tol)}
         for part, (c, half) in self._parts(s).items():
-            v[f"{part}_cube_overlap"] = np.maximum(0.0, _box_overlap(c, half, cube, (h, h, h)) - tol)
+            v[f"{part}_cube_overlap"] = _box_overlap(c, half, cube, (h, h, h), tol)
         # Above its resting height the cube must be held: centred between closed pads.
         rel = cube - hand - np.array([0.0, 0.0, sc["grasp_offset"]])
         hold_err = np.sqrt(np.sum(np.maximum(0.0, np.abs(rel) - sc["hold_tol"]) ** 2, -1)
@@ -780,9 +719,9 @@ class PickPlace(GoalEnv):
         v["cube_unsupported"] = np.where(lifted > 0, np.minimum(np.maximum(lifted, 0.0), hold_err), 0.0)
         return v
 
-    def _held(self, rng, air_z):
+    def _held(self, rng):
         """A state with the cube held in the closed gripper at a random pose."""
-        s = self.scene
+        s, air_z = self.scene, self.scene["cube_air_z"]
         cube = np.append(rng.uniform(s["cube_goal_low"][:2], s["cube_goal_high"][:2]), rng.uniform(*air_z))
         hand = cube - np.array([0.0, 0.0, s["grasp_offset"]])
         return np.concatenate([hand, [2 * s["cube_half"]], cube]).astype(np.float32)
@@ -797,21 +736,18 @@ class PickPlace(GoalEnv):
                 return state
 
     def sample_state(self, rng):
-        s = self.scene
-        if rng.random() < 0.3:
-            return self._held(rng, s["cube_air_z"])
-        return self._on_table(rng, np.subtract(s["hand_low"][:2], 0.03), np.add(s["hand_high"][:2], 0.03))
+        lo, hi = np.subtract(self.scene["hand_low"][:2], 0.03), np.add(self.scene["hand_high"][:2], 0.03)
+        return self._held(rng) if rng.random() < 0.3 else self._on_table(rng, lo, hi)
 
     def sample_goal_state(self, rng):
         s = self.scene
         if rng.random() < s["air_goal_fraction"]:
-            return self._held(rng, s["cube_air_z"])
+            return self._held(rng)
         return self._on_table(rng, s["cube_goal_low"][:2], s["cube_goal_high"][:2], grip=s["grip_range"][1])
 
     def _goal_to_state(self, goal):
         s = self.scene
-        lifted = goal[5] > cube_rest_z(s)
-        grip = 2 * s["cube_half"] if lifted else s["grip_range"][1]
+        grip = 2 * s["cube_half"] if goal[5] > cube_rest_z(s) else s["grip_range"][1]  # lifted: held
         return np.concatenate([goal[:3], [grip], goal[3:]])
 
     def _keypoints(self, s):
@@ -829,118 +765,13 @@ def make(name):
     return _CLASSES[name]()
 
 
-# Scripted state-based controllers (they show each task is solvable; collect uses them noisily) ----
-def _toward(target, now, step):
-    """Action in [-1, 1] that moves `now` to `target` (position servo: next = now + a * step)."""
-    return np.clip((np.asarray(target) - now) / step, -1.0, 1.0)
-
-
-def _scripted_reacher(env, state, goal):
-    """Joint-space move to the IK solution nearer the current angles (the joint box is convex)."""
-    sols = env.ik(np.asarray(goal, dtype=np.float64)[None])[:, 0]  # (2, 2)
-    ok = [env.is_valid(env._state_from_q(q)[0]) for q in sols]
-    far = [np.max(np.abs(q - state[:2])) + (0.0 if k else 1e3) for q, k in zip(sols, ok)]
-    return _toward(sols[int(np.argmin(far))], state[:2], env.scene["max_joint_step"])
-
-
-def _segment_distance(p, a, b):
-    """Distance from point p to the segment [a, b]."""
-    ab = b - a
-    t = np.clip((p - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
-    return np.linalg.norm(a + t * ab - p)
-
-
-def _scripted_pusher(env, state, goal):
-    """Get behind the puck (circling around it if needed), push it along the line to its goal,
-    then take the hand to its own goal, stepping sideways when the straight way would touch the puck."""
-    s = env.scene
-    hand, puck, target = state[:2].astype(float), state[2:4].astype(float), np.asarray(goal[2:4], float)
-    R = s["hand_radius"] + s["puck_radius"]  # centre distance at contact
-    dist = np.linalg.norm(target - puck)
-    if dist < 0.005:
-        hand_goal = np.asarray(goal[:2], float)
-        if _segment_distance(puck, hand, hand_goal) > R + 0.003:
-            return _toward(hand_goal, hand, s["hand_step"])
-        away = (hand - puck) / max(np.linalg.norm(hand - puck), 1e-9)  # unit, puck -> hand
-        side = np.array([-away[1], away[0]])
-        side *= np.sign(side @ (hand_goal - hand)) or 1.0  # round the puck on the goal's side
-        return _toward(puck + (R + 0.02) * (away + side), hand, s["hand_step"])
-    u = (target - puck) / dist  # push direction
-    n = np.array([-u[1], u[0]])
-    along, side = (hand - puck) @ u, (hand - puck) @ n
-    pre_push = puck - (R + 0.01) * u
-    if along < -R + 0.005 and abs(side) < 0.01:  # in position: push, keeping on the line of centres
-        way = puck - R * u + min(dist, s["hand_step"]) * u - side * n
-    elif _segment_distance(puck, hand, pre_push) > R + 0.003:  # clear way behind the puck
-        way = pre_push
-    else:  # circle around the puck, 50 degrees at a time, toward its back
-        now, back = np.arctan2(side, along), np.pi  # angles in the (u, n) frame
-        turn = np.angle(np.exp(1j * (back - now)))
-        ang = now + np.clip(turn, -np.deg2rad(50), np.deg2rad(50)) if abs(turn) > 1e-6 else now + np.deg2rad(50)
-        way = puck + (R + 0.02) * (np.cos(ang) * u + np.sin(ang) * n)
-    return _toward(way, hand, s["hand_step"])
-
-
-def _scripted_pickplace(env, state, goal):
-    """Open above the cube, descend, close, carry to the goal (in the air or onto the table); a
-    cube placed on the table is let go and the open hand goes to its own goal above the cube."""
-    s = env.scene
-    h, off = s["cube_half"], np.array([0.0, 0.0, s["grasp_offset"]])
-    hand, grip, cube = state[:3].astype(float), float(state[3]), state[4:7].astype(float)
-    cube_goal = np.asarray(goal[3:6], float)
-    clear_z = s["table_z"] + 2 * h + s["pad_half"][2] + 0.015  # pads clear a cube lying on the table
-    on_table_goal = cube_goal[2] <= cube_rest_z(s)
-    rel = cube - hand - off
-    held = grip < 2 * h + 0.006 and np.all(np.abs(rel) < np.array(s["hold_tol"]) + 0.005) \
-        and cube[2] > s["table_z"] + h - 0.005
-
-    def act(hand_target, g):
-        return np.append(_toward(hand_target, hand, s["hand_step"]), g)
-
-    if held:
-        carry = cube_goal - off - rel  # hand position that puts the held cube on its goal
-        xy_error = np.linalg.norm(cube[:2] - cube_goal[:2])
-        if xy_error > 0.03:  # travel above the table, descend near the goal
-            carry[2] = max(carry[2], clear_z)
-        elif on_table_goal and xy_error < 0.01 and abs(cube[2] - cube_goal[2]) < 0.004:
-            return act(hand, 1.0)  # placed: let go
-        return act(carry, -1.0)  # keep squeezing
-    if np.linalg.norm(cube - cube_goal) < 0.01:  # placed on its table goal: open hand to its own goal
-        hand_goal = np.asarray(goal[:3], float)
-        if np.linalg.norm(hand[:2] - hand_goal[:2]) > 0.01:  # lift, travel above the cube's height
-            return act(np.append(hand[:2] if hand[2] < clear_z - 0.01 else hand_goal[:2],
-                                 max(clear_z, hand_goal[2])), 1.0)
-        return act(hand_goal, 1.0)
-    above = np.append(cube[:2], max(clear_z, cube[2] - off[2]))
-    if np.linalg.norm(hand[:2] - cube[:2]) > 0.008:
-        if hand[2] < clear_z - 0.01 and np.linalg.norm(hand[:2] - cube[:2]) > 0.02:
-            return act(np.append(hand[:2], clear_z), 1.0)  # lift first, do not sweep the cube
-        return act(above, 1.0)
-    if grip < 2 * h + 0.02 and hand[2] > cube[2] - off[2] + 0.01:
-        return act(hand, 1.0)  # open before descending
-    grasp = cube - off
-    if abs(hand[2] - grasp[2]) > 0.004:
-        return act(grasp, 1.0)
-    return act(grasp, -1.0)  # close
-
-
-_SCRIPTED = {"reacher": _scripted_reacher, "pusher": _scripted_pusher, "pickplace": _scripted_pickplace}
-
-
-def scripted_action(env, obs):
-    """State-based expert action for obs (uses obs["state"] and obs["desired_goal"])."""
-    return _SCRIPTED[env.name](env, obs["state"], obs["desired_goal"])
-
-
-# Random-exploration data (consecutive transitions) for the VAEs and the physics losses ------------
+# Exploration data (consecutive transitions) for the VAEs and the physics losses -----------------
 def _exploration_start(env, rng):
     """A random valid configuration; half of the time with the hand placed next to the object so
     that random actions produce contact (pushes, grasps)."""
-    state = env.sample_state(rng)
-    s = env.scene
+    state, s = env.sample_state(rng), env.scene
     if env.name == "pusher" and rng.random() < 0.5:
-        ang = rng.uniform(0, 2 * np.pi)
-        gap = s["hand_radius"] + s["puck_radius"] + rng.uniform(0.003, 0.03)
+        ang, gap = rng.uniform(0, 2 * np.pi), s["hand_radius"] + s["puck_radius"] + rng.uniform(0.003, 0.03)
         hand = np.clip(state[2:4] + gap * np.array([np.cos(ang), np.sin(ang)]), s["hand_low"], s["hand_high"])
         near = np.concatenate([hand, state[2:4]]).astype(np.float32)
         state = near if env.is_valid(near) else state
@@ -954,62 +785,46 @@ def _exploration_start(env, rng):
     return state
 
 
-class _Explorer:
-    """Exploration policy of one reset segment: either sticky uniform-random actions, or the
-    scripted controller toward a random goal with Gaussian noise (pickplace: with random
-    gripper flips, which drop a carried cube)."""
-
-    def __init__(self, env, rng):
-        self.env, self.rng = env, rng
-        self.scripted = rng.random() < 0.5
-        self.goal = env.sample_goal(rng)
-        self.a = rng.uniform(-1, 1, env.action_dim)
-        self.flip = 0
-
-    def __call__(self, state):
-        env, rng = self.env, self.rng
-        if not self.scripted:
-            if rng.random() < 0.3:  # sticky: keep the action for ~3 steps on average
-                self.a = rng.uniform(-1, 1, env.action_dim)
-            return self.a.copy()
-        if rng.random() < 0.02 or env._distances(env.goal_of(state), self.goal)[0] < 0.02:  # reached: next goal
-            self.goal = env.sample_goal(rng)
-        a = _SCRIPTED[env.name](env, state, self.goal) + rng.normal(0, 0.3, env.action_dim)
-        if env.name == "pickplace":
-            if self.flip == 0 and rng.random() < 0.04:
-                self.flip = int(rng.integers(2, 8))  # open (or close) for a few steps
-            if self.flip > 0:
-                self.flip -= 1
-                a[3] = -np.sign(a[3]) if a[3] != 0 else 1.0
-        return np.clip(a, -1, 1)
-
-
-def collect(env, n, rng, reset_every=100, log=print):
-    """n consecutive transitions of random exploration, resetting to a random valid state
-    (`sample_state`, hand sometimes next to the object) every reset_every steps. It drives
-    env's own simulator, so call env.reset() before running episodes afterwards.
-
-    Returns numpy arrays: image, next_image (n, 84, 84, 3) uint8; state, next_state, velocity,
-    next_velocity (n, S) float32; action (n, A) float32; episode_start (n,) bool.
-    """
+def collect(env, n, rng, expert, reset_every=100, log=print):
+    """n consecutive transitions of exploration, resetting to a random valid state (`sample_state`,
+    hand sometimes next to the object) every reset_every steps. Half of the segments act at random
+    (sticky uniform actions), half follow the scripted `expert(state, goal_state) -> action`
+    (physics.TaskModel.act) toward random goals with Gaussian noise (pickplace: with random gripper
+    flips, which drop a carried cube). It drives env's own simulator, so call env.reset() before
+    running episodes afterwards. Returns numpy arrays: image, next_image (n, 84, 84, 3) uint8;
+    state, next_state, velocity, next_velocity (n, S) float32; action (n, A) float32;
+    episode_start (n,) bool."""
     S, A, H = env.state_dim, env.action_dim, IMAGE_SIZE
-    data = {"image": np.empty((n, H, H, 3), np.uint8), "next_image": np.empty((n, H, H, 3), np.uint8),
-            "state": np.empty((n, S), np.float32), "next_state": np.empty((n, S), np.float32),
-            "velocity": np.empty((n, S), np.float32), "next_velocity": np.empty((n, S), np.float32),
-            "action": np.empty((n, A), np.float32), "episode_start": np.zeros(n, bool)}
-    t0, last_log = time.time(), time.time()
+    spec = {"image": ((H, H, 3), np.uint8), "state": ((S,), np.float32), "velocity": ((S,), np.float32)}
+    data = {p + k: np.empty((n, *shape), dt) for k, (shape, dt) in spec.items() for p in ("", "next_")}
+    data.update(action=np.empty((n, A), np.float32), episode_start=np.zeros(n, bool))
+    t0 = last_log = time.time()
     for i in range(n):
-        if i % reset_every == 0:
+        if i % reset_every == 0:  # a new segment
             env.set_state(_exploration_start(env, rng))
-            policy = _Explorer(env, rng)
-            image, state, vel = env.render(), env.get_state(), env.state_velocity()
+            scripted, goal, sticky, flip = rng.random() < 0.5, env.sample_goal(rng), rng.uniform(-1, 1, A), 0
+            now = (env.render(), env.get_state(), env.state_velocity())
             data["episode_start"][i] = True
-        a = policy(state)
+        if not scripted:
+            if rng.random() < 0.3:  # sticky: keep the action for ~3 steps on average
+                sticky = rng.uniform(-1, 1, A)
+            a = sticky
+        else:
+            if rng.random() < 0.02 or env._distances(env.goal_of(now[1]), goal)[0] < 0.02:  # reached: next
+                goal = env.sample_goal(rng)
+            a = expert(now[1], env.goal_to_state(goal)) + rng.normal(0, 0.3, A)
+            if env.name == "pickplace":
+                if flip == 0 and rng.random() < 0.04:
+                    flip = int(rng.integers(2, 8))  # open (or close) for a few steps
+                if flip > 0:
+                    flip -= 1
+                    a[3] = -np.sign(a[3]) if a[3] != 0 else 1.0
+            a = np.clip(a, -1, 1)
         env._advance(a)
-        next_image, next_state, next_vel = env.render(), env.get_state(), env.state_velocity()
-        data["image"][i], data["state"][i], data["velocity"][i], data["action"][i] = image, state, vel, a
-        data["next_image"][i], data["next_state"][i], data["next_velocity"][i] = next_image, next_state, next_vel
-        image, state, vel = next_image, next_state, next_vel  # obs = next_obs
+        nxt = (env.render(), env.get_state(), env.state_velocity())
+        for k, x, x_next in zip(spec, now, nxt):
+            data[k][i], data["next_" + k][i] = x, x_next
+        data["action"][i], now = a, nxt  # obs = next_obs
         if log is not None and time.time() - last_log > 5.0:
             last_log = time.time()
             log(f"collect {env.name}: {i + 1}/{n} transitions, {(i + 1) / (last_log - t0):.0f}/s")
@@ -1018,58 +833,33 @@ def collect(env, n, rng, reset_every=100, log=print):
     return data
 
 
-# CLI: --bench, --show -----------------------------------------------------------------------------
-def bench(n=1000):
-    """Per env: control steps per second with 84x84 rendering (n random actions after a reset)."""
-    for name in ENVS:
+# CLI ----------------------------------------------------------------------------------------------
+def main(argv=None):
+    args = sys.argv[1:] if argv is None else argv
+    if not args or set(args) - {"--show", "--bench"}:
+        print("usage: python envs.py [--show (write envs_show.png)] [--bench (steps/s with rendering)]")
+        return 1
+    if "--show" in args:
+        from matplotlib.figure import Figure
+        fig, rng = Figure(figsize=(9.6, 3.4 * len(ENVS))), np.random.default_rng(0)
+        axes = fig.subplots(2 * len(ENVS), 6, subplot_kw=dict(xticks=[], yticks=[]))
+        for name, frames, goals in zip(ENVS, axes[0::2], axes[1::2]):  # per env: a row of each
+            env = make(name)
+            for top, bottom in zip(frames, goals):
+                top.imshow(env.render(env.sample_state(rng)))
+                bottom.imshow(env.render_goal(env.sample_goal(rng)))
+                top.set_title(f"{name} frame", fontsize=7)
+                bottom.set_title(f"{name} goal", fontsize=7)
+        fig.tight_layout()
+        fig.savefig("envs_show.png", dpi=120)
+    for name in ENVS if "--bench" in args else ():
         env = make(name)
-        actions = np.random.default_rng(0).uniform(-1, 1, (n, env.action_dim))
         env.reset(seed=0)  # creates the renderer outside the timing
         t0 = time.perf_counter()
-        for a in actions:
+        for a in np.random.default_rng(0).uniform(-1, 1, (1000, env.action_dim)):
             if env.step(a)[3]:
                 env.reset()
-        print(f"{name}: {n / (time.perf_counter() - t0):.0f} steps/s with 84x84 rendering")
-        env.close()
-
-
-def show(out="envs_show.png", n=6, seed=0):
-    """PNG grid: per env one row of random valid frames and one row of goal images."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(2 * len(ENVS), n, figsize=(1.6 * n, 3.4 * len(ENVS)))
-    rng = np.random.default_rng(seed)
-    for k, name in enumerate(ENVS):
-        env = make(name)
-        env.reset(seed=seed)
-        for j in range(n):
-            axes[2 * k, j].imshow(env.render(env.sample_state(rng)))
-            axes[2 * k, j].set_title(f"{name} frame", fontsize=7)
-            axes[2 * k + 1, j].imshow(env.render_goal(env.sample_goal(rng)))
-            axes[2 * k + 1, j].set_title(f"{name} goal", fontsize=7)
-        env.close()
-    for ax in axes.ravel():
-        ax.set(xticks=[], yticks=[])
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    print(f"wrote {out}")
-
-
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--bench", action="store_true", help="steps/s with 84x84 rendering, per env")
-    p.add_argument("--show", action="store_true", help="write a PNG grid of random frames and goal images")
-    p.add_argument("--out", default="envs_show.png", help="PNG file for --show")
-    p.add_argument("--steps", type=int, default=1000, help="steps per env for --bench")
-    args = p.parse_args(argv)
-    if not (args.bench or args.show):
-        p.print_help()
-        return 1
-    if args.show:
-        show(args.out)
-    if args.bench:
-        bench(n=args.steps)
+        print(f"{name}: {1000 / (time.perf_counter() - t0):.0f} steps/s with 84x84 rendering")
     return 0
 
 

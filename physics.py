@@ -3,11 +3,15 @@
 Implements the physics side of the paper's enhanced p^3-VAE (Sections 4.2, 4.4-4.5):
 the functional F of Eq. (5) (an RK4 rollout of the task ODE y' = f(y, a)), the key points
 the non-trainable physics layer renders, the physics validity P(z_g) and reachability
-R(z_g | s_t) of Eq. (11) / the four sampling steps of Section 4.4, and the physics loss of
-Algorithm 1, line 7 (constraint violations + ODE consistency on real consecutive frames).
+R(z_g | s_t) of Eq. (11) / the four sampling steps of Section 4.4, the physics loss of
+Algorithm 1, line 7 (constraint violations + ODE consistency + the energy bounds of Sec. 4.3 on
+real consecutive frames; vae.physics_loss weighs them), and one scripted controller per task
+(R's rollout policy, and the expert of the exploration data).
 
 Every scene constant (dt, action scales, radii, table height, link lengths, limits) is read
-from `envs.SCENE`; none is retyped here.
+from `envs.SCENE`; none is retyped here. Smoothing: contact and limit switches use sigmoids /
+softplus with a stated sharpness, so that every right-hand side is C^1 and the losses have
+gradients through contact onsets and limits.
 
 References
 - The paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
@@ -20,19 +24,17 @@ References
   "Physics-integrated variational autoencoders for robust and interpretable generative
   modeling", NeurIPS 2021; p^3-VAE: G. Thoreau et al. 2022 (the paper's [thoreau2022physics]).
 
-Smoothing: contact and limit switches use sigmoids / softplus with a stated sharpness, so that
-every right-hand side is C^1 and the losses have gradients through contact onsets and limits.
-
 Paper -> code
   F of Eq. (5), RK4 rollout of y' = f(y, a)         rk4_step, rk4, TaskModel.step / .rollout
   physics layer of Eq. (5): key points              TaskModel.forward_kinematics
   P(z_g) of Eq. (11), Sec. 4.4 step 2               TaskModel.violations, TaskModel.validity
   R(z_g | s_t) of Eq. (11), Sec. 4.4 step 3         TaskModel.reachability (rollout under the
                                                     greedy TaskModel.controller)
-  Alg. 1 line 7, physics loss                        constraint_loss, ode_consistency_loss
-  Sec. 4.3 "Conservation Laws" (energy/smoothness)   energy_loss (TaskModel.energy_terms)
-  Sec. 4.5 task models                               ReacherModel, PusherModel, PickPlaceModel
+  Alg. 1 line 7, physics loss                       constraint_loss, ode_consistency_loss,
+  Sec. 4.3 "Conservation Laws" (energy/smoothness)  energy_loss (TaskModel.energy_terms)
+  Sec. 4.5 task models                              ReacherModel, PusherModel, PickPlaceModel
 """
+import numpy as np
 import torch
 
 import envs
@@ -40,12 +42,9 @@ import envs
 
 # --------------------------------------------------------------------------- RK4
 def rk4_step(f, y, u, h):
-    """One classical RK4 step of y' = f(y, u) with u held constant over the step.
-
-    k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3),
-    y_next = y + h/6 (k1 + 2 k2 + 2 k3 + k4)   (Hairer et al., Table II.1.2).
-    y: (B, D), u: (B, A) (anything f accepts), h: step in seconds.
-    """
+    """One classical RK4 step of y' = f(y, u) with u held constant over the step; y: (B, D), u: (B, A)
+    (anything f accepts), h: step in seconds. k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2),
+    k4 = f(y + h k3), y_next = y + h/6 (k1 + 2 k2 + 2 k3 + k4)   (Hairer et al., Table II.1.2)."""
     k1 = f(y, u)
     k2 = f(y + 0.5 * h * k1, u)
     k3 = f(y + 0.5 * h * k2, u)
@@ -54,11 +53,8 @@ def rk4_step(f, y, u, h):
 
 
 def rk4(f, y0, u, h, steps):
-    """RK4 rollout over `steps` steps of size h; the functional F of Eq. (5).
-
-    u is either constant, shape (B, A), or one control per step, shape (steps, B, A).
-    Returns the final state (B, D).
-    """
+    """RK4 rollout over `steps` steps of size h, the functional F of Eq. (5): the final state (B, D).
+    u is either constant, shape (B, A), or one control per step, shape (steps, B, A)."""
     y = y0
     per_step = torch.is_tensor(u) and u.dim() == y0.dim() + 1
     for i in range(steps):
@@ -83,9 +79,7 @@ HINGE_EPS = 1e-3  # m (or rad): width of the C^1 hinge used by the violations
 # tolerance, minus HINGE_EPS / 2). Joint angles: 200/m times the reach in m/rad (shoulder L1 + L2,
 # elbow L2), so a joint-limit excess weighs like the fingertip displacement it causes.
 W_LENGTH = 200.0
-# The servos settle within a control step up to a small residual (<= 2% extra travel in the env),
-# so the energy/smoothness bounds allow 5% more than the nominal step.
-SERVO_SLACK = 1.05
+SERVO_SLACK = 1.05  # servos settle up to a residual (<= 2% extra travel): energy bounds allow 5% more
 
 
 def softplus(x, beta):
@@ -121,13 +115,11 @@ def box_overlap(c1, h1, c2, h2):
 
 def limit_stop(q, v, lo, hi, k):
     """Velocity v of a coordinate q, stopped smoothly at the limits lo <= q <= hi (C^1 in q, v).
-
     v = sp(v) - sp(-v) exactly (sp = softplus); the outward part is gated by a sigmoid of the
     distance to the limit: q' = sp(v) sigma(k (hi - q) - c) - sp(-v) sigma(k (q - lo) - c),
     c = LIMIT_OFFSET. Far from the limits q' = v; inward motion stays free. Pushing on a limit
     for one control step overshoots it by ln(1 + k |v| dt e^-c) / k (0.7 mm for the hand box);
-    resting on a limit (v = 0) the state drifts inward at < log2 / BETA_STOP (0.03 mm per step).
-    """
+    resting on a limit (v = 0) the state drifts inward at < log2 / BETA_STOP (0.03 mm per step)."""
     c = LIMIT_OFFSET
     return (softplus(v, BETA_STOP) * torch.sigmoid(k * (hi - q) - c)
             - softplus(-v, BETA_STOP) * torch.sigmoid(k * (q - lo) - c))
@@ -136,10 +128,8 @@ def limit_stop(q, v, lo, hi, k):
 # ------------------------------------------------------------------ base model
 class TaskModel:
     """One task's physics (Sec. 4.5): state layout, smooth ODE, key points, violations, P and R.
-
     y has `ode_dim` components: the env's state layout first (`y[..., :state_dim]`), internal
-    variables a single frame does not show (pickplace: the cube's velocity) after them.
-    """
+    variables a single frame does not show (pickplace: the cube's velocity) after them."""
 
     name = None
     keypoint_names = ()
@@ -147,13 +137,9 @@ class TaskModel:
     def __init__(self):
         s = self.scene = envs.SCENE[self.name]
         self.state_names = tuple(s["state_names"])
-        self.state_dim = len(self.state_names)
-        self.ode_dim = self.state_dim
-        self.action_dim = s["action_dim"]
-        self.dt = s["dt"]
-        self.horizon = s["max_episode_steps"]
-        self.goal_index = list(s["goal_index"])
-        self.substeps = SUBSTEPS
+        self.state_dim = self.ode_dim = len(self.state_names)
+        self.action_dim, self.dt, self.horizon = s["action_dim"], s["dt"], s["max_episode_steps"]
+        self.goal_index, self.substeps = list(s["goal_index"]), SUBSTEPS
         # R = exp(-d^2 / sigma^2), sigma = 2 x success threshold: R = 0.78 at the threshold, 0.37 at 2x.
         self.sigma_reach = 2.0 * s["success_threshold"]
         self.weights = {}  # validity weight w per violation name (1/m or 1/rad)
@@ -162,13 +148,17 @@ class TaskModel:
         """Scene constant `key` as a tensor of like's dtype and device."""
         return torch.as_tensor(self.scene[key], dtype=like.dtype, device=like.device)
 
+    def hand_box(self, like):
+        """(low, high) of the hand box (pusher, pickplace) as tensors like `like`."""
+        return self.c("hand_low", like), self.c("hand_high", like)
+
     # -- ODE -----------------------------------------------------------------------------------
     def to_ode(self, state, velocity=None):
         """(B, state_dim) env state (+ optional d(state)/dt, unused here) -> (B, ode_dim) y."""
         return state
 
     def dynamics(self, y, u):
-        """dy/dt = f(y, u), C^1; u in [-1, 1]^action_dim."""
+        """dy/dt = f(y, u) of the subclass docstring (Sec. 4.5 task model), C^1 in y; u in [-1, 1]^A."""
         raise NotImplementedError
 
     def step(self, y, u):
@@ -177,11 +167,9 @@ class TaskModel:
         return rk4(self.dynamics, y, u.clamp(-1.0, 1.0), self.dt / self.substeps, self.substeps)
 
     def rollout(self, y, u, k):
-        """F of Eq. (5): the state after k control steps from y (k = 0: to_ode(y)).
-
-        u is a control held over all steps (B, A), one control per step (k, B, A), or a
-        closed-loop policy: a callable u(y) -> (B, A) applied to the state at each step.
-        """
+        """F of Eq. (5): the state after k control steps from y (k = 0: to_ode(y)). u is a control
+        held over all steps (B, A), one control per step (k, B, A), or a closed-loop policy: a
+        callable u(y) -> (B, A) applied to the state at each step."""
         y = self.to_ode(y)
         for i in range(k):
             y = self.step(y, u(y) if callable(u) else u[i] if u.dim() == 3 else u)
@@ -189,11 +177,13 @@ class TaskModel:
 
     # -- geometry and validity -----------------------------------------------------------------
     def forward_kinematics(self, y):
-        """(B, K, 3) world key points in keypoint_names order (what the physics layer renders)."""
+        """(B, K, 3) world key points in keypoint_names order (what the physics layer of Eq. (5)
+        renders; env.keypoints)."""
         raise NotImplementedError
 
     def violations(self, y):
-        """{name: (B,) >= 0}: smooth versions of env.violations (same names, units, tolerances)."""
+        """{name: (B,) >= 0}: smooth versions of env.violations (same names, units, tolerances), the
+        terms of P in Eq. (11)."""
         raise NotImplementedError
 
     def validity(self, y):
@@ -207,18 +197,23 @@ class TaskModel:
 
     # -- reachability --------------------------------------------------------------------------
     def controller(self, y, y_goal):
-        """Bounded greedy action in [-1, 1]^A that drives y toward y_goal."""
+        """Bounded greedy action in [-1, 1]^A that drives y toward y_goal (the task's one scripted
+        controller: R's rollout policy, and the expert of the exploration data via `act`)."""
         raise NotImplementedError
 
-    def reachability(self, y_goal, y_now, horizon=None):
-        """R(z_g | s_t) of Eq. (11) / Sec. 4.4 step 3, in [0, 1].
+    def act(self, state, goal_state):
+        """The controller on one env state toward one goal state, numpy in and out: the scripted
+        expert of envs.collect (envs.py has no torch), env.goal_to_state(goal) as the goal."""
+        y, g = (torch.as_tensor(np.asarray(v, np.float32))[None] for v in (state, goal_state))
+        with torch.no_grad():
+            return self.controller(self.to_ode(y), self.to_ode(g))[0].numpy().astype(np.float64)
 
-        Rolls the task model out from y_now for `horizon` control steps (default: the episode
-        length) under the greedy controller and scores the final distance d over the goal
-        components by exp(-d^2 / sigma^2), sigma = 2 x the env's success threshold. A sampling
-        score, not a loss: computed without gradients. y_goal (B, D); y_now (B, D), or (D,) / (1, D)
-        for one current state against B candidate goals.
-        """
+    def reachability(self, y_goal, y_now, horizon=None):
+        """R(z_g | s_t) of Eq. (11) / Sec. 4.4 step 3, in [0, 1]: rolls the task model out from y_now
+        for `horizon` control steps (default: the episode length) under the greedy controller and
+        scores the final distance d over the goal components by exp(-d^2 / sigma^2), sigma = 2 x the
+        env's success threshold. A sampling score, not a loss: computed without gradients.
+        y_goal (B, D); y_now (B, D), or (D,) / (1, D) for one current state against B candidate goals."""
         horizon = self.horizon if horizon is None else horizon
         with torch.no_grad():
             y_goal, y = self.to_ode(y_goal), self.to_ode(y_now.reshape(-1, y_now.shape[-1]))
@@ -262,7 +257,6 @@ class ReacherModel(TaskModel):
         return elbow, elbow + l2 * torch.stack([torch.cos(a12), torch.sin(a12)], -1)
 
     def dynamics(self, y, u):
-        """y' = f(y, u) of the class docstring (Sec. 4.5 task model); C^1 in y."""
         (l1, l2), s = self.scene["link_lengths"], self.scene
         lo, hi = self.c("joint_range", y).T  # (2,), (2,)
         q = y[:, :2]
@@ -274,7 +268,6 @@ class ReacherModel(TaskModel):
         return torch.cat([w, tip_dot], -1)  # (B, 4)
 
     def forward_kinematics(self, y):
-        """(B, K, 3) key points in keypoint_names order (physics layer of Eq. 5; env.keypoints)."""
         elbow, _ = self.fk(y[:, :2])
         base = self.c("base_xy", y).expand_as(elbow)
         z = self.c("arm_z", y).expand(y.shape[0], 1)
@@ -282,7 +275,6 @@ class ReacherModel(TaskModel):
         return torch.stack([torch.cat([p, z], -1) for p in pts], 1)  # (B, 3, 3)
 
     def violations(self, y):
-        """Smooth env.violations (same names and tolerances): the terms of P in Eq. (11)."""
         (lo1, hi1), (lo2, hi2) = self.scene["joint_range"]
         q1, q2, tol = y[:, 0], y[:, 1], self.scene["joint_tol"]
         _, tip = self.fk(y[:, :2])
@@ -337,8 +329,7 @@ class PusherModel(TaskModel):
     in the env (condim 1), so the puck takes the hand's velocity component along the normal;
     friction and damping dominate (the env's puck stops within one control step), so no momentum
     is carried and momentum conservation is NOT a loss here. The energy/smoothness term instead
-    bounds the work: the puck can only move as far as the hand that pushes it (energy_terms).
-    """
+    bounds the work: the puck can only move as far as the hand that pushes it (energy_terms)."""
 
     name = "pusher"
     keypoint_names = ("hand", "puck")
@@ -353,11 +344,9 @@ class PusherModel(TaskModel):
         return self.c("table_low", like) + r, self.c("table_high", like) - r
 
     def dynamics(self, y, u):
-        """y' = f(y, u) of the class docstring (Sec. 4.5 task model); C^1 in y."""
         s = self.scene
         hand, puck = y[:, :2], y[:, 2:4]
-        hand_dot = limit_stop(hand, u * (s["hand_step"] / self.dt),
-                              self.c("hand_low", y), self.c("hand_high", y), K_LIMIT)
+        hand_dot = limit_stop(hand, u * (s["hand_step"] / self.dt), *self.hand_box(y), K_LIMIT)
         d = puck - hand
         dist = safe_norm(d, eps=1e-6)
         n = d / dist[:, None]
@@ -372,17 +361,14 @@ class PusherModel(TaskModel):
         return torch.cat([hand_dot, puck_dot], -1)  # (B, 4)
 
     def forward_kinematics(self, y):
-        """(B, K, 3) key points in keypoint_names order (physics layer of Eq. 5; env.keypoints)."""
         z = self.c("puck_height", y).expand(y.shape[0], 1) / 2  # hand and puck touch at this height
         return torch.stack([torch.cat([y[:, :2], z], -1), torch.cat([y[:, 2:4], z], -1)], 1)  # (B, 2, 3)
 
     def violations(self, y):
-        """Smooth env.violations (same names and tolerances): the terms of P in Eq. (11)."""
         s, tol = self.scene, self.scene["contact_tol"]
         gap = safe_norm(y[:, :2] - y[:, 2:4]) - s["hand_radius"] - s["puck_radius"]
         return {
-            "hand_box": smooth_hinge(box_excess(y[:, :2], self.c("hand_low", y), self.c("hand_high", y))
-                                     - s["box_tol"]),
+            "hand_box": smooth_hinge(box_excess(y[:, :2], *self.hand_box(y)) - s["box_tol"]),
             "puck_table": smooth_hinge(box_excess(y[:, 2:4], *self.puck_box(y)) - tol),
             "hand_puck_overlap": smooth_hinge(-gap - tol),
         }
@@ -488,26 +474,24 @@ class PickPlaceModel(TaskModel):
         return between, between * closed, rel
 
     def dynamics(self, y, u):
-        """y' = f(y, u) of the class docstring (Sec. 4.5 task model); C^1 in y."""
         s = self.scene
         h, g, mu = s["cube_half"], s["gravity"], s["cube_friction"]
         hand, grip, cube, vel = y[:, :3], y[:, 3], y[:, 4:7], y[:, 7:10]
         between, grasped, rel = self.grasp(y)
         # The pads squeeze (and friction holds the cube) only while a[3] commands closing (env).
         held = grasped * torch.sigmoid(K_SQUEEZE * (-u[:, 3] - A_SQUEEZE))
-        hand_dot = limit_stop(hand, u[:, :3] * (s["hand_step"] / self.dt),
-                              self.c("hand_low", y), self.c("hand_high", y), K_LIMIT)
+        hand_dot = limit_stop(hand, u[:, :3] * (s["hand_step"] / self.dt), *self.hand_box(y), K_LIMIT)
         lo, hi = s["grip_range"]
         lo_eff = lo + between * (2 * h - lo)
         grip_dot = limit_stop(grip, u[:, 3] * (s["grip_step"] / self.dt), lo_eff, hi, K_LIMIT)
         # Free cube: gravity, table normal force N (per unit mass), table damping, Coulomb friction.
         pen = s["table_z"] + h - cube[:, 2]
         normal = K_TABLE * softplus(pen, K_CONTACT)  # (B,) ~ g when resting
-        v_xy = vel[:, :2]
+        vxy = vel[:, :2]
         # Coulomb friction -mu N v / |v|, smoothed below |v| ~ FRICTION_EPS N / g: the slope at rest
         # stays mu g / FRICTION_EPS (RK4-stable) however hard the table pushes.
-        eps_v = FRICTION_EPS * normal[:, None] / g
-        friction = -mu * normal[:, None] * v_xy / torch.sqrt((v_xy * v_xy).sum(-1, keepdim=True) + eps_v ** 2 + 1e-12)
+        eps2 = (FRICTION_EPS * normal[:, None] / g) ** 2
+        friction = -mu * normal[:, None] * vxy / torch.sqrt((vxy * vxy).sum(-1, keepdim=True) + eps2 + 1e-12)
         acc_z = -g + normal - torch.sigmoid(K_CONTACT * pen) * D_TABLE * vel[:, 2]
         free_acc = torch.cat([friction, acc_z[:, None]], -1)  # (B, 3)
         push = torch.cat([self.pad_push(y, hand_dot, grip_dot), torch.zeros_like(grip[:, None])], -1)
@@ -517,12 +501,10 @@ class PickPlaceModel(TaskModel):
 
     def pad_push(self, y, hand_dot, grip_dot):
         """(B, 2) horizontal cube velocity from the pads pushing it (quasi-static, friction dominates).
-
-        For each pad: per-axis box overlaps o (pad vs cube); contact gate prod_a sigmoid(K o_a);
-        the push acts along the horizontal axis of least overlap (soft choice sigmoid(K (o_y - o_x)))
-        with speed sp(pad velocity toward the cube) + K_PEN hinge(o). A closing pad thus centres an
-        off-centre cube in the opening, and a pad moving sideways into the cube shoves it.
-        """
+        For each pad: per-axis box overlaps o (pad vs cube); contact gate prod_a sigmoid(K o_a); the
+        push acts along the horizontal axis of least overlap (soft choice sigmoid(K (o_y - o_x))) with
+        speed sp(pad velocity toward the cube) + K_PEN hinge(o). A closing pad thus centres an
+        off-centre cube in the opening, and a pad moving sideways into the cube shoves it."""
         h, px = self.scene["cube_half"], self.scene["pad_half"][0]
         half = self.c("pad_half", y) + h  # (3,) overlap threshold per axis
         v = torch.zeros_like(y[:, 4:6])
@@ -541,24 +523,22 @@ class PickPlaceModel(TaskModel):
     def parts(self, y):
         """Centres (B, 3) and half sizes (3,) of pad_l, pad_r and palm (env PickPlace._parts)."""
         (px, _, pz), (_, _, mz) = self.scene["pad_half"], self.scene["palm_half"]
-        zeros = torch.zeros_like(y[:, 3])
+        zeros, pad = torch.zeros_like(y[:, 3]), self.c("pad_half", y)
         off = torch.stack([y[:, 3] / 2 + px, zeros, zeros], -1)
         palm = y[:, :3] + torch.stack([zeros, zeros, zeros + pz + mz], -1)
-        return {"pad_l": (y[:, :3] - off, self.c("pad_half", y)), "pad_r": (y[:, :3] + off, self.c("pad_half", y)),
+        return {"pad_l": (y[:, :3] - off, pad), "pad_r": (y[:, :3] + off, pad),
                 "palm": (palm, self.c("palm_half", y))}
 
     def forward_kinematics(self, y):
-        """(B, K, 3) key points in keypoint_names order (physics layer of Eq. 5; env.keypoints)."""
         p = self.parts(y)
         return torch.stack([y[:, :3], y[:, 4:7], p["pad_l"][0], p["pad_r"][0]], 1)  # (B, 4, 3)
 
     def violations(self, y):
-        """Smooth env.violations (same names and tolerances): the terms of P in Eq. (11)."""
         s, tol = self.scene, self.scene["contact_tol"]
         h, hand, grip, cube = s["cube_half"], y[:, :3], y[:, 3], y[:, 4:7]
         lo, hi = s["grip_range"]
         v = {
-            "hand_box": smooth_hinge(box_excess(hand, self.c("hand_low", y), self.c("hand_high", y)) - s["box_tol"]),
+            "hand_box": smooth_hinge(box_excess(hand, *self.hand_box(y)) - s["box_tol"]),
             "grip_range": smooth_hinge(torch.maximum(lo - grip, grip - hi) - tol),  # pads pressed on a cube
             "cube_off_table": smooth_hinge(box_excess(cube[:, :2], self.c("table_low", y) + h,
                                                       self.c("table_high", y) - h) - tol),
@@ -618,7 +598,8 @@ class PickPlaceModel(TaskModel):
         grasp_at = cube - off
         a_free = torch.where(
             xy_err > 0.008,
-            torch.where((hand[:, 2:3] < clear_z - 0.01) & (xy_err > 0.02), act(lift_first, open_), act(above, open_)),
+            torch.where((hand[:, 2:3] < clear_z - 0.01) & (xy_err > 0.02), act(lift_first, open_),
+                        act(above, open_)),
             torch.where((grip < 2 * h + 0.02) & (hand[:, 2:3] > grasp_at[:, 2:3] + 0.01), act(hand, open_),
                         torch.where((hand[:, 2:3] - grasp_at[:, 2:3]).abs() > 0.004, act(grasp_at, open_),
                                     act(grasp_at, close))))

@@ -9,25 +9,18 @@ fixed goal images every epoch. What differs between the methods lives in one goa
 each (`GOAL_SPACES`): what the agent observes, how a goal is proposed, how HER's "env" relabel
 goals are drawn, and the reward.
 
-  pirig    p3-VAE (Eqs. 5-10) + the physics-informed sampler of Eq. (11), Sec. 4.4's four steps:
-           N candidates z ~ p(z); P = validity of f_I^theta(z_I) under the task physics;
-           R = reachability of that state from the current one (RK4 rollout); draw ONE candidate
-           with probability proportional to P * R (sampling-importance-resampling, not top-1).
-  rig      beta-VAE, goals z_g ~ N(0, I) (Nair et al. 2018; Eq. 4).
-  skewfit  beta-VAE retrained online on replay frames drawn proportional to p^(x)^alpha, alpha = -1;
+  pirig    p3-VAE (Eqs. 5-10) + Eq. (11) by Sec. 4.4's four steps: N candidates z ~ p(z);
+           P = validity of f_I^theta(z_I) under the task physics; R = reachability of that state
+           from the current one (RK4 rollout); draw ONE candidate with probability ~ P * R.
+  rig      beta-VAE, goals z_g ~ N(0, I), reward -||z - z_g|| (Nair et al. 2018; Eq. 4).
+  skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -1; its
            exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
-  oracle   true states, and the object part of the true goal (Config.oracle_goal).
+  oracle   true states, the object part of the true goal, reward -||object - object_g||.
 
-Rewards: latent methods -||z - z_g||_2 (RIG); Oracle -||object - object_g||_2 ("state" gives
--||s - s_g||_2 over the whole goal). Metrics at the last step of each evaluation episode: object
-distance, hand distance, VAE distance ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the
-flattened [0, 1] image (multiworld's definition) and success. Beyond the paper, the goal validity
-rate: the share of a method's imagined goals (decoded images) whose state, read by an independent
-state regressor trained on real frames, the environment's exact `is_valid` accepts.
-
-References: Nair et al. 2018 (RIG), Pong et al. 2020 (Skew-Fit), Nair et al. 2020 (CC-RIG),
-Thoreau et al. 2022 (p3-VAE).
+Metrics at the last step of each evaluation episode: object and hand distance, VAE distance
+||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
+success; beyond the paper, the goal validity rate of the imagined goals (an independent judge).
 """
 import argparse
 import csv
@@ -43,6 +36,7 @@ import torch
 import torch.nn as nn
 
 import envs
+import physics
 import vae
 from agent import TD3, HERBuffer, TD3Config, arg, oracle_goal_index
 
@@ -160,7 +154,8 @@ def cached(path, make, load, save):
 def collect_dataset(env, cfg):
     """Fig. 1 stage 1: exploration frames with their states; cached per (env, seed)."""
     def make():
-        return envs.collect(env, cfg.n_collect, np.random.default_rng(seeds_of(cfg).data))
+        return envs.collect(env, cfg.n_collect, np.random.default_rng(seeds_of(cfg).data),
+                            physics.PHYSICS[env.name].act)
 
     def save(d, p):
         buf = io.BytesIO()
@@ -231,13 +226,6 @@ def pirig_goal(model, z_now, n_candidates, horizon, rng, generator):
     return goals[0] if single else goals
 
 
-@torch.no_grad()
-def prior_goal(model, generator, x0=None):
-    """RIG: z_g ~ N(0, I) (Eq. 4's prior); CC-RIG: [z ~ N(0, I), c(x_0)] for the episode's first frame."""
-    z = model.sample_prior(1, generator=generator) if x0 is None else model.sample_prior(x0[None], generator=generator)
-    return z[0].numpy()
-
-
 def skew_weights(log_p, alpha):
     """Skew-Fit's sampling weights w_i proportional to p^(x_i)^alpha, normalised (log space)."""
     lw = alpha * np.asarray(log_p, np.float64)
@@ -266,10 +254,13 @@ class GoalSpace:
     def encode(self, images, x0=None):
         """Frames (84, 84, 3) or (B, 84, 84, 3) uint8 -> mu of q(z|x) as float32 numpy."""
         images = np.asarray(images)
-        single = images.ndim == 3
-        x = images[None] if single else images  # (84, 84, 3) -> (1, 84, 84, 3)
-        z = self.model.encode(x).numpy().astype(np.float32)
-        return z[0] if single else z
+        x = images[None] if images.ndim == 3 else images  # (84, 84, 3) -> (1, 84, 84, 3)
+        z = self.model.encode(x, *self.context(x, x0)).numpy().astype(np.float32)
+        return z[0] if images.ndim == 3 else z
+
+    def context(self, x, x0):
+        """Extra inputs of the encoder besides the frames x (CC-RIG: the context frame)."""
+        return ()
 
     def observe(self, obs, x0):
         """What the agent sees of obs; x0 is the episode's first frame (CC-RIG's context)."""
@@ -285,9 +276,10 @@ class GoalSpace:
     def begin_epoch(self, seeds, explore):
         """Called with the reset seeds and exploration-start flags of the epoch's episodes."""
 
+    @torch.no_grad()
     def episode_goal(self, k, obs):
-        """The behaviour goal of the epoch's k-th episode, which starts at obs."""
-        return prior_goal(self.model, self.generator)
+        """The behaviour goal of the epoch's k-th episode, which starts at obs: z_g ~ N(0, I)."""
+        return self.model.sample_prior(1, generator=self.generator)[0].numpy()
 
     def env_goals(self, n, rng):
         """HER's "env" relabel goals: n draws of the method's goal distribution."""
@@ -338,17 +330,12 @@ class CCRIGGoals(GoalSpace):
         super().__init__(*args)
         self.contexts = []  # c(x_0) of the episodes so far: the context of HER's "env" goals
 
-    @torch.no_grad()
-    def encode(self, images, x0=None):
-        images = np.asarray(images)
-        single = images.ndim == 3
-        x = images[None] if single else images  # (84, 84, 3) -> (1, 84, 84, 3)
-        x0 = np.repeat(np.asarray(x0).reshape(1, *x.shape[1:]), len(x), 0)  # one context frame per image
-        z = self.model.encode(x, x0).numpy().astype(np.float32)
-        return z[0] if single else z
+    def context(self, x, x0):
+        return (np.repeat(np.asarray(x0).reshape(1, *x.shape[1:]), len(x), 0),)  # one x_0 per frame
 
+    @torch.no_grad()
     def episode_goal(self, k, obs):
-        goal = prior_goal(self.model, self.generator, obs["image"])
+        goal = self.model.sample_prior(obs["image"][None], generator=self.generator)[0].numpy()
         self.contexts.append(goal[self.model.z_dim:])
         return goal
 
@@ -580,27 +567,19 @@ def goal_validity(env, regressor, images):
     return states, valid
 
 
-def save_goal_grid(images, valid, path, title, n=32):
-    """PNG grid of imagined goals, each framed green (valid) or red (invalid)."""
-    import matplotlib
-    matplotlib.use("Agg")
+def save_goal_grid(images, valid, path, n=32, cols=8):
+    """PNG grid of the first n imagined goals (B, 3, 84, 84) in [0, 1], each framed green (valid)
+    or red (invalid) by a 3-pixel border."""
     import matplotlib.pyplot as plt
     n = min(n, len(images))
-    cols = 8
-    rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(cols * 1.2, rows * 1.3))
-    for k, ax in enumerate(np.atleast_1d(axes).ravel()):
-        ax.set_xticks([]), ax.set_yticks([])
-        if k >= n:
-            ax.axis("off")
-            continue
-        ax.imshow(np.asarray(images[k]).transpose(1, 2, 0))  # (3, 84, 84) -> (84, 84, 3)
-        for s in ax.spines.values():
-            s.set_edgecolor("tab:green" if valid[k] else "tab:red")
-            s.set_linewidth(3)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    save_png(fig, path, dpi=80)
+    tiles = np.ones((-(-n // cols) * cols, 90, 90, 3), np.float32)  # blank tiles pad the last row
+    for k in range(n):
+        tiles[k, :, :] = (0.2, 0.7, 0.2) if valid[k] else (0.85, 0.15, 0.15)
+        tiles[k, 3:87, 3:87] = np.asarray(images[k]).transpose(1, 2, 0)  # (3, 84, 84) -> (84, 84, 3)
+    rows = tiles.reshape(-1, cols, 90, 90, 3).transpose(0, 2, 1, 3, 4)  # (R, 90, C, 90, 3)
+    buf = io.BytesIO()
+    plt.imsave(buf, rows.reshape(rows.shape[0] * 90, cols * 90, 3), format="png")
+    write_atomic(path, buf.getvalue())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -652,25 +631,9 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         space.begin_epoch(seeds_ep, explore)
         for k, seed in enumerate(seeds_ep):
             obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]))
-            x0 = obs["image"]
-            o = [space.observe(obs, x0)]
-            goal = space.episode_goal(k, obs)  # Fig. 1: the imagined (or true) goal of the episode
-            ag, acts, imgs = [space.achieved(obs, o[0])], [], [x0]
-            for _ in range(H):
-                if t_env < cfg.td3.start_steps:
-                    a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
-                else:
-                    a = agent.explore(o[-1], goal)
-                obs, _, terminated, truncated, _ = env.step(a)  # obs = next_obs
-                t_env += 1
-                o.append(space.observe(obs, x0))
-                ag.append(space.achieved(obs, o[-1]))
-                acts.append(a)
-                imgs.append(obs["image"])
-                if terminated or truncated:  # truncation is a time limit, not a terminal: bootstrap
-                    break
-            buffer.add_episode(np.stack(o), np.stack(ag), np.stack(acts), goal,
-                               images=np.stack(imgs) if space.images else None)
+            o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
+            buffer.add_episode(o, ag, acts, goal, images=imgs)
+            t_env += len(acts)
             # Eq. (2): the gradient steps owed for this episode's env steps, on HER-relabelled batches
             if t_env >= min(cfg.td3.start_steps, cfg.td3.batch_size):
                 owed += cfg.td3.updates_per_step * len(acts)
@@ -703,6 +666,29 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     return final
 
 
+def run_episode(env, space, agent, k, obs, rng, random_steps=0):
+    """The epoch's k-th training episode from its first obs, toward the goal the method proposes;
+    the first random_steps actions are uniform (TD3's warm-up). -> observations (T+1, O),
+    achieved goals (T+1, G), actions (T, A), the goal, and the frames (T+1, 84, 84, 3) or None."""
+    x0 = obs["image"]
+    o = [space.observe(obs, x0)]
+    goal = space.episode_goal(k, obs)  # Fig. 1: the imagined (or true) goal of the episode
+    ag, acts, imgs = [space.achieved(obs, o[0])], [], [x0]
+    for t in range(env.max_episode_steps):
+        if t < random_steps:
+            a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
+        else:
+            a = agent.explore(o[-1], goal)
+        obs, _, terminated, truncated, _ = env.step(a)  # obs = next_obs
+        o.append(space.observe(obs, x0))
+        ag.append(space.achieved(obs, o[-1]))
+        acts.append(a)
+        imgs.append(obs["image"])
+        if terminated or truncated:  # truncation is a time limit, not a terminal: bootstrap
+            break
+    return np.stack(o), np.stack(ag), np.stack(acts), goal, np.stack(imgs) if space.images else None
+
+
 def epoch_line(tag, row, eta, epochs):
     """The progress line of one epoch (row: one row of progress.csv)."""
     return (f"[{tag}] epoch {row['epoch']}/{epochs} | env steps {row['env_steps']} | "
@@ -719,8 +705,7 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
     _, valid = goal_validity(env, judge["model"], images)
     log(f"[{tag}] goal validity rate {valid.mean():.3f} of {len(valid)} imagined goals")
     if out_dir:
-        save_goal_grid(images, valid, os.path.join(out_dir, "imagined_goals.png"),
-                       f"{tag.split('/')[0]} on {env.name}: imagined goals (green = valid, red = invalid)")
+        save_goal_grid(images, valid, os.path.join(out_dir, "imagined_goals.png"))
     return dict(goal_validity_rate=float(valid.mean()), regressor_error=judge["error"],
                 judge_real_valid_rate=judge["real_valid_rate"])
 

@@ -6,8 +6,8 @@
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
 
-Results layout (shared DESIGN.md): OUT/<env>/<method>/seed<k>/{progress.csv, final.json, vae.pt,
-agent.pt, imagined_goals.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the random-exploration
+Results layout: OUT/<env>/<method>/seed<k>/{progress.csv, final.json, vae.pt,
+agent.pt, imagined_goals.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the exploration
 data and the goal-validity judge of one (env, seed), which every method of that seed shares.
 A run with final.json is finished and skipped on rerun; every file is written atomically, so an
 interrupted run_all restarts the unfinished runs cleanly. OUT/report.md holds Table 1 (mean and
@@ -48,10 +48,10 @@ BUDGETS = {
     "quick": dict(n_collect=1000, vae_epochs=2, epochs=3, steps_per_epoch=250, eval_goals=5,
                   validity_goals=200, regressor_epochs=4, skew_retrain_every=2, skew_retrain_steps=20,
                   skew_pool=200, n_candidates=50, td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
-    # the largest comparison run so far (3 envs x 5 methods x 3 seeds): README, Results
+    # an hour-scale comparison (3 envs x 5 methods x 3 seeds in ~1.3 h on 2 workers)
     "medium": dict(n_collect=5000, vae_epochs=6, epochs=10, regressor_epochs=15),
     # pirig.Config's defaults, with 80 RL epochs (80k env steps: the Oracle has converged on all
-    # three envs by then, README, The Oracle) and 8 VAE epochs, so that 3 seeds fit in 8 h
+    # three envs by then) and 8 VAE epochs, so that 3 seeds fit in about 8 h on 2 workers
     "default": dict(epochs=80, vae_epochs=8),
 }
 
@@ -221,7 +221,7 @@ def plot_curves(res, env_name, path):
             m = y.mean(0)
             ax.plot(x, m, label=METHOD_LABEL[method], marker="o" if n < 10 else None, ms=3)
             if len(y) > 1:
-                ci = T_975.get(len(y) - 1, 1.96) * y.std(0, ddof=1) / math.sqrt(len(y))
+                ci = t_975(len(y) - 1) * y.std(0, ddof=1) / math.sqrt(len(y))
                 ax.fill_between(x, m - ci, m + ci, alpha=0.2)
         ax.set_xlabel("epoch")
         ax.set_ylabel(label)

@@ -26,7 +26,7 @@ torch.set_num_threads(1)  # the CI machine has 2 cores; tests are measured on on
 
 
 # ==============================================================================================
-# envs: Tests of envs.py (issue 2): frames, seeding, rewards, bad input, validity, camera, solvability.
+# envs: Tests of envs.py: frames, seeding, rewards, bad input, validity, camera, solvability.
 # ==============================================================================================
 
 # (channel, rgb predicate) for the saturated part colours of envs.py
@@ -264,13 +264,16 @@ def test_camera_matrix_projects_to_rendered_centroid(all_envs, name, part, colou
 
 @pytest.mark.parametrize("name", envs.ENVS)
 def test_scripted_controller_solves_task(all_envs, name):
-    env = all_envs[name]
+    """The physics model's controller (R's rollout policy and the exploration expert) solves the
+    task in the simulator itself, from the env's nominal resets."""
+    env, expert = all_envs[name], physics.PHYSICS[name].act
     n, lifted = 10, 0
     successes = 0
     for k in range(n):
         obs, info = env.reset(seed=100 + k)
+        goal_state = env.goal_to_state(obs["desired_goal"])
         for _ in range(env.max_episode_steps):
-            obs, _, _, truncated, info = env.step(envs.scripted_action(env, obs))
+            obs, _, _, truncated, info = env.step(expert(obs["state"], goal_state))
         assert truncated
         successes += info["success"]
         if name == "pickplace" and obs["desired_goal"][5] > 0.05 and info["success"]:
@@ -311,7 +314,7 @@ def test_object_oracle_is_given_and_rewarded_on_the_object_part_only():
 # ==============================================================================================
 
 # Transitions per env for the one-step tests (pickplace needs enough falls, lifts and pushes).
-N_TRANSITIONS = {"reacher": 400, "pusher": 1000, "pickplace": 1500}
+N_TRANSITIONS = {"reacher": 600, "pusher": 1000, "pickplace": 1500}
 _DATA = {}
 
 
@@ -319,7 +322,7 @@ def transitions(name):
     """Simulator transitions of random exploration (envs.collect), cached per env."""
     if name not in _DATA:
         env = envs.make(name)
-        _DATA[name] = envs.collect(env, N_TRANSITIONS[name], np.random.default_rng(0), log=None)
+        _DATA[name] = envs.collect(env, N_TRANSITIONS[name], np.random.default_rng(0), physics.PHYSICS[name].act, log=None)
         env.close()
     return _DATA[name]
 
@@ -676,7 +679,7 @@ def test_dynamics_smooth_and_rollouts_bounded(name):
 @pytest.fixture(scope="module")
 def pusher_data():
     env = envs.make("pusher")
-    data = vae.prepare_data(envs.collect(env, 256, np.random.default_rng(0)), 0.25, seed=0)
+    data = vae.prepare_data(envs.collect(env, 256, np.random.default_rng(0), physics.PHYSICS[env.name].act), 0.25, seed=0)
     cam = env.camera_matrix()
     env.close()
     return data, cam
@@ -726,6 +729,26 @@ def test_unsupervised_elbo_stops_gradient_to_decoder_but_reaches_encoder(pusher_
     L, _ = vae.supervised_elbo(model, x, model.normalise(data["state"][:8]), x1, torch.as_tensor(data["action"][:8]))
     (-L.mean()).backward()
     assert model.decoder.renderer.out.weight.grad.abs().max() > 0
+
+
+def test_physics_loss_energy_term_reaches_f_I_theta(pusher_data):
+    """The energy bounds of Sec. 4.3 are part of the physics loss (Alg. 1, l. 7): zero on real
+    consecutive states, positive where the readout teleports the hand, and their gradient reaches
+    the decoder's f_I^theta; they take no label, so they act on unlabelled frames too."""
+    data, cam = pusher_data
+    s, s2, a = (torch.as_tensor(data[k][:16]) for k in ("state", "next_state", "action"))
+    grads = {}
+    for w_energy in (10.0, 0.0):
+        model = make_p3(data, cam, w_constraint=0.0, w_ode=0.0, w_energy=w_energy)
+        _, info = vae.physics_loss(model, model.normalise(s), model.normalise(s), model.normalise(s2), a)
+        assert info["energy"] < 1e-3  # real transitions respect the bounds
+        jump = s2.clone()
+        jump[:, :2] += 0.1  # the hand 10 cm farther in one control step (the servo moves 2 cm)
+        loss, info = vae.physics_loss(model, model.normalise(s), model.normalise(s), model.normalise(jump), a)
+        assert info["energy"] > 0.5
+        loss.backward()
+        grads[w_energy] = max(float(p.grad.abs().max()) for p in model.decoder.f_I_theta.parameters())
+    assert grads[10.0] > 0 and grads[0.0] == 0  # the energy term, and nothing else here, moves f_I^theta
 
 
 def test_physics_layer_has_no_trainable_parameters(pusher_data):
@@ -1152,7 +1175,7 @@ def test_pirig_goal_draws_proportional_to_P_times_R():
 
 def test_physics_filter_raises_valid_share_of_prior_samples():
     env = envs.make("pusher")
-    data = envs.collect(env, 200, np.random.default_rng(0))
+    data = envs.collect(env, 200, np.random.default_rng(0), physics.PHYSICS[env.name].act)
     mean, std = pirig.vae.state_normaliser(data["state"])
     model = pirig.vae.P3VAE("pusher", env.camera_matrix(), mean, std, dim_E=2)
     gen = torch.Generator().manual_seed(0)
@@ -1236,6 +1259,16 @@ def test_run_all_writes_report_and_skips_finished_runs(tmp_path, tiny_budget, ca
     run_all.main(argv)
     assert "skipping 2 finished run(s)" in capsys.readouterr().out
     assert os.path.getmtime(os.path.join(out, "pusher", "rig", "seed0", "final.json")) == stamp
+
+
+@pytest.mark.parametrize("df", [1, 2, 5, 9, 10, 11, 20, 50])
+def test_t_quantile_matches_integrated_student_t_density(df):
+    """P(T <= t_975(df)) = 0.975 for Student's t, by integrating torch.distributions' density."""
+    t_q = run_all.t_975(df)
+    x = torch.linspace(0.0, t_q, 200_001, dtype=torch.float64)
+    pdf = torch.distributions.StudentT(torch.tensor(float(df), dtype=torch.float64)).log_prob(x).exp()
+    cdf = 0.5 + torch.trapezoid(pdf, x).item()  # symmetric about 0
+    assert abs(cdf - 0.975) < 2e-5, (df, t_q, cdf)
 
 
 def test_shards_cover_every_run_once():

@@ -1,5 +1,5 @@
-"""Image models of PI-RIG: the beta-VAE (RIG, Skew-Fit), the context-conditioned VAE (CC-RIG) and
-the physics-informed p3-VAE (PI-RIG), for 84x84 RGB frames.
+"""Image models of PI-RIG for 84x84 RGB frames: the beta-VAE (RIG, Skew-Fit), the context-conditioned
+VAE (CC-RIG) and the physics-informed p3-VAE (PI-RIG).
 
 Paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
 Self-Supervised RL", Sections 3.2-4.3.
@@ -14,23 +14,18 @@ Self-Supervised RL", Sections 3.2-4.3.
   Alg. 1 l.7 physics loss P_tau(z_I)                                 -> physics_loss
   (Skew-Fit) importance-sampled log p^(x)                            -> skew_log_p
 
-Interpretation: z_I is the physical state one frame shows, in normalised units; f_I^theta is a
-trainable affine map (initialised to the identity) followed by de-normalisation; F is the classical
-RK4 rollout of the task ODE, physics.TaskModel.rollout (k = 0 reconstructs x_t, k = 1 predicts
-x_{t+1} from a_t); the non-trainable physics layer is forward kinematics + the env's 3x4 camera
-matrix + differentiable Gaussian key-point maps; a trainable renderer conditioned on z_E paints the
-RGB frame from those maps (a deviation from the paper: a fixed layer alone cannot paint).
+Interpretation: z_I is the physical state a frame shows, normalised; f_I^theta a trainable affine map
+then de-normalisation; F the task ODE's RK4 rollout (k = 0 reconstructs x_t, k = 1 predicts x_{t+1} from
+a_t); f_E a fixed physics layer (forward kinematics, the env's camera matrix, Gaussian key-point maps) and
+a trainable renderer conditioned on z_E (a deviation from the paper: a fixed layer alone cannot paint).
 
-References (ideas and numbers only, no code copied): Kingma & Welling 2014, Auto-Encoding
-  Variational Bayes (reparameterisation, closed-form KL); Higgins et al. 2017, beta-VAE; Nair et al.
-  2018, Visual RL with Imagined Goals (RIG), whose rlkit pusher example (examples/rig/pusher/rig.py)
-  trains its ConvVAE with representation_size=4, beta=10/128; Pong et al. 2020, Skew-Fit (p^(x) by
-  importance sampling, weights p^(x)^alpha, alpha=-1); Nair et al. 2020, Contextual Imagined Goals
-  (CC-RIG: encoder q(z|x, x0), context encoder c(x0), decoder p(x|z, c(x0)), and a context
-  reconstruction term so c(x0) keeps x0); Thoreau et al. 2022, p3VAE (semi-supervised L/U/L_c,
-  stop-gradient of U on the decoder); Jakab et al. 2018 (Gaussian key-point heat maps as a rendering
-  bottleneck); Finn et al. 2016, Deep Spatial Autoencoders (spatial soft-argmax key points); Shi et
-  al. 2016, sub-pixel convolution (pixel_shuffle) for the renderer's output.
+References (ideas and numbers only, no code copied): Kingma & Welling 2014, VAE (reparameterisation,
+  closed-form KL); Higgins et al. 2017, beta-VAE; Nair et al. 2018, RIG, whose rlkit pusher example
+  (examples/rig/pusher/rig.py) trains its ConvVAE with representation_size=4, beta=10/128; Pong et al.
+  2020, Skew-Fit (p^(x) by importance sampling, weights p^(x)^alpha, alpha=-1); Nair et al. 2020, CC-RIG
+  (the context-conditioned VAE); Thoreau et al. 2022, p3VAE (semi-supervised L/U/L_c, stop-gradient of U
+  on the decoder); Jakab et al. 2018 (key-point heat maps as a rendering bottleneck); Finn et al. 2016,
+  Deep Spatial Autoencoders (spatial soft-argmax); Shi et al. 2016, sub-pixel convolution (pixel_shuffle).
 """
 from __future__ import annotations
 
@@ -39,7 +34,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -48,18 +43,18 @@ import torch.nn.functional as F_nn
 from torch.func import functional_call
 
 import physics as physics_module
+from agent import arg
 
 IMAGE_SIZE = 84
 LOG_2PI = math.log(2.0 * math.pi)
 
-# Decoder noise of the Gaussian likelihood p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]: a puck
-# moved by one pixel (~30 pixel values changing by ~0.5) costs ~400 nats, far above the few nats
-# the KL charges per latent, which keeps small objects in the code.
+# Decoder noise of p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]: a puck moved by one pixel (~30 pixel
+# values changing by ~0.5) costs ~400 nats, far above the few nats the KL charges per latent: small
+# objects stay in the code.
 SIGMA_X = 0.1
-# beta of Eqs. (3)-(4). rlkit's RIG pusher example uses beta = 10/128 with a Bernoulli likelihood
-# summed over pixels; relative to the KL our sigma = 0.1 Gaussian weighs the pixels ~10x more (a
-# Bernoulli's curvature 1/(p(1-p)) is a Gaussian's with sigma = sqrt(p(1-p)) ~ 0.3), so the plain
-# ELBO, beta = 1, is roughly their 10/128 in effect.
+# beta of Eqs. (3)-(4). rlkit's RIG pusher example uses 10/128 with a Bernoulli likelihood summed over
+# pixels; relative to the KL our sigma = 0.1 Gaussian weighs the pixels ~10x more (a Bernoulli's curvature
+# 1/(p(1-p)) is a Gaussian's with sigma = sqrt(p(1-p)) ~ 0.3), so beta = 1 is roughly their 10/128.
 BETA = 1.0
 
 
@@ -67,20 +62,16 @@ def as_image_tensor(x) -> torch.Tensor:
     """Accept (B,84,84,3) uint8 numpy/torch or (B,3,84,84) float; return (B,3,84,84) float32 in [0,1]."""
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(np.ascontiguousarray(x))
-    if x.dim() == 3:
-        x = x.unsqueeze(0)
+    x = x.unsqueeze(0) if x.dim() == 3 else x
     if x.dtype == torch.uint8:  # (B, 84, 84, 3) uint8 -> (B, 3, 84, 84) float32 in [0, 1]
         return x.permute(0, 3, 1, 2).float().div_(255.0)
     x = x.float()
-    if x.shape[-1] == 3 and x.shape[1] != 3:
-        x = x.permute(0, 3, 1, 2)  # (B, 84, 84, 3) float -> (B, 3, 84, 84)
-    return x
+    return x.permute(0, 3, 1, 2) if x.shape[-1] == 3 and x.shape[1] != 3 else x  # float (B, 84, 84, 3) too
 
 
 # --- Conv encoder / decoder for 84x84 RGB ----------------------------------------------------
 def _convs(widths, strides):
-    """3x3 convs (padding 1) from widths[i] to widths[i + 1] channels with stride strides[i],
-    ReLU between them (none after the last)."""
+    """3x3 convs (padding 1), widths[i] -> widths[i + 1] channels at stride strides[i], ReLU between."""
     layers = []
     for c_in, c_out, stride in zip(widths[:-1], widths[1:], strides):
         layers += [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.ReLU()]
@@ -88,18 +79,15 @@ def _convs(widths, strides):
 
 
 class ConvEncoder(nn.Module):
-    """E(x): stride-2 convs 16-32 (84 -> 42 -> 21), a conv at 21x21 giving C feature maps, then a
-    spatial soft-argmax (Finn et al. 2016) turning each map into the expected image position (u, v)
-    of its activation, and a global path (convs 32-64 to 6x6, a linear layer). Output: [2C soft-argmax
-    coordinates, feature_dim global features]. Why the soft-argmax: a flatten + linear head memorises
-    the training frames' positions; the soft-argmax reads each position off its map."""
+    """E(x) -> [2C key-point coordinates, feature_dim features]: stride-2 convs 16-32 (84 -> 42 -> 21), a
+    conv giving C maps at 21x21, their spatial soft-argmax (Finn et al. 2016) and a global path. Why the
+    soft-argmax: a flatten + linear head memorises the training frames' positions; it reads them off maps."""
 
     def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32):
         super().__init__()
         C, n = keypoints, 21
         self.conv = _convs([in_channels, 16, 32, C], strides=[2, 2, 1])  # 84 -> 42 -> 21 -> C maps at 21
-        glob = _convs([C, 32, 64], strides=[2, 2])  # -> 32 x 11x11 -> 64 x 6x6
-        self.glob = nn.Sequential(nn.ReLU(), *glob, nn.ReLU())
+        self.glob = nn.Sequential(nn.ReLU(), *_convs([C, 32, 64], strides=[2, 2]), nn.ReLU())  # -> 64 x 6x6
         self.fc = nn.Linear(64 * 6 * 6, feature_dim)
         self.register_buffer("coords", (torch.arange(n, dtype=torch.float32) + 0.5) / n * 2 - 1)
         # The data's mean frame, subtracted at the input (set by fit_mean_image before training)
@@ -119,11 +107,9 @@ class ConvEncoder(nn.Module):
 def spatial_soft_argmax(h, coords):
     """Each (n, n) map of h (B, C, n, n) as a distribution p = softmax over its cells -> its expected
     column u and row v in the units of coords (n cell centres), [u, v] (B, 2C) (Finn et al. 2016)."""
-    B, C, H, W = h.shape
-    p = F_nn.softmax(h.flatten(2), -1).view(B, C, H, W)  # (B, C, n*n) -> (B, C, n, n)
+    p = F_nn.softmax(h.flatten(2), -1).view(h.shape)  # (B, C, n*n) -> (B, C, n, n)
     p_u, p_v = p.sum(2), p.sum(3)  # (B, C, n) marginals over columns and over rows
-    u, v = (p_u * coords).sum(-1), (p_v * coords).sum(-1)  # (B, C) each
-    return torch.cat([u, v], 1)
+    return torch.cat([(p_u * coords).sum(-1), (p_v * coords).sum(-1)], 1)  # [u, v], (B, 2C)
 
 
 class ConvDecoder(nn.Module):
@@ -143,10 +129,9 @@ class ConvDecoder(nn.Module):
         )
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        """Unbounded mean of p(x|z), (B, 3, 84, 84); no sigmoid (a saturated sigmoid on the white
-        table has ~zero gradient). The net paints the difference from the data's mean frame."""
+        """Unbounded mean of p(x|z) (no sigmoid: a saturated one has ~zero gradient on the white table)."""
         h = self.fc(z).view(-1, 64, 6, 6)  # (B, in_dim) -> (B, 64, 6, 6)
-        return self.deconv(h) + self.mean_image  # (B, 3, 84, 84)
+        return self.deconv(h) + self.mean_image  # (B, 3, 84, 84): the net paints the difference
 
 
 class GaussianHead(nn.Module):
@@ -163,17 +148,15 @@ class GaussianHead(nn.Module):
 
 @torch.no_grad()
 def fit_mean_image(model, images, max_frames: int = 2000):
-    """Set the mean frame of every ConvEncoder/ConvDecoder of `model` not fitted yet (once: a model
-    retrained online keeps its normalisation). Why: the objects cover < 1% of an 84x84 frame, so at
-    init every frame gets nearly the same code and a beta-VAE (even at beta = 0) settles on the
-    empty table for minutes; relative to the mean frame the moving parts are the whole signal."""
+    """Set once the mean frame of every ConvEncoder/ConvDecoder of `model` (a model retrained online keeps
+    it). Why: objects cover < 1% of a frame, so at init all frames get nearly one code and a beta-VAE (even
+    at beta = 0) sits on the empty table for minutes; relative to the mean frame they are all the signal."""
     n = len(images)
     idx = np.linspace(0, n - 1, min(n, max_frames)).astype(int)
     mean = as_image_tensor(images[idx]).mean(0)  # (N, 3, 84, 84) -> (3, 84, 84)
     for m in model.modules():
         if isinstance(m, (ConvEncoder, ConvDecoder)) and not bool(m.mean_fitted):
-            reps = m.mean_image.shape[0] // 3
-            m.mean_image.copy_(mean.repeat(reps, 1, 1))  # (3, 84, 84) -> (3 * reps, 84, 84)
+            m.mean_image.copy_(mean.repeat(m.mean_image.shape[0] // 3, 1, 1))  # (3 or 6, 84, 84)
             m.mean_fitted.fill_(True)
 
 
@@ -185,9 +168,8 @@ def reparameterize(mu, logvar, generator=None):
 
 # --- Loss terms shared by every VAE ----------------------------------------------------------
 def reconstruction_log_lik(x, x_hat, sigma: float = SIGMA_X):
-    """log p(x|z) of Eqs. (3), (8), (9): Gaussian N(x; x_hat, sigma^2 I) summed over pixels -> (B,).
-    With a fixed sigma this is Eq. (4)'s squared error up to the factor 1/(2 sigma^2) and a constant;
-    the constant is kept so skew_log_p returns a real log density."""
+    """log p(x|z) of Eqs. (3), (8), (9), N(x; x_hat, sigma^2 I) summed over pixels -> (B,): Eq. (4)'s
+    squared error over 2 sigma^2, plus a constant kept so that skew_log_p returns a real log density."""
     D = x[0].numel()
     sq = (x - x_hat).pow(2).flatten(1).sum(1)  # (B, 3*84*84) -> (B,)
     return -0.5 * sq / sigma ** 2 - D * (math.log(sigma) + 0.5 * LOG_2PI)
@@ -218,11 +200,13 @@ def beta_vae_loss(log_lik, kl, beta: float = BETA):
 
 
 class ImageVAE(nn.Module):
-    """What every model here offers: encode(x) = the mean of q(z|x) (encode_dist), decode(z) = the
-    mean of p(x|z) (decode_mean) clamped to [0, 1], and prior samples z ~ N(0, I)."""
+    """Every model's encode(x) = mean of q(z|x), decode(z) = mean of p(x|z) in [0, 1], prior z ~ N(0, I)."""
 
     def encode(self, x, *context):
         return self.encode_dist(x, *context)[0]
+
+    def decode_mean(self, z):
+        return self.decoder(z)  # unbounded mean of p(x|z), used by the likelihood
 
     def decode(self, z, *args, **kwargs):
         return self.decode_mean(z, *args, **kwargs).clamp(0.0, 1.0)  # (B, 3, 84, 84) in [0, 1]
@@ -231,7 +215,6 @@ class ImageVAE(nn.Module):
         return torch.randn(n, self.latent_dim, generator=generator)
 
 
-# --- beta-VAE (RIG, Skew-Fit) -----------------------------------------------------------------
 class BetaVAE(ImageVAE):
     """beta-VAE, Eqs. (3)-(4): q(z|x) = N(mu(x), sigma(x)^2), p(z) = N(0, I), Gaussian p(x|z)."""
 
@@ -245,9 +228,6 @@ class BetaVAE(ImageVAE):
     def encode_dist(self, x):
         return self.head(self.encoder(as_image_tensor(x)))
 
-    def decode_mean(self, z):
-        return self.decoder(z)  # unbounded mean of p(x|z), used by the likelihood
-
     def loss(self, batch):
         x = as_image_tensor(batch["image"])
         mu, logvar = self.encode_dist(x)
@@ -258,7 +238,6 @@ class BetaVAE(ImageVAE):
         return loss, {"loss": loss.item(), "log_lik": log_lik.mean().item(), "kl": kl.mean().item()}
 
 
-# --- Context-conditioned VAE (CC-RIG, Nair et al. 2020) ---------------------------------------
 def conditional_elbo_loss(log_lik_x, kl_z, log_lik_x0, kl_c, beta: float = BETA):
     """CC-VAE loss (Nair et al. 2020): the CVAE ELBO of x given the context c(x0), plus a VAE term
     reconstructing x0 from c alone so that the context code keeps the information of x0:
@@ -284,16 +263,15 @@ class ConditionalVAE(ImageVAE):
     def context_dist(self, x0):
         return self.context_head(self.context_encoder(as_image_tensor(x0)))
 
+    def posteriors(self, x, x0):
+        """(mu_z, logvar_z) of q(z|x, x0), x and x0 stacked as 6 channels, and (mu_c, logvar_c) of q(c|x0)."""
+        return (*self.head(self.encoder(torch.cat([x, x0], 1))), *self.context_dist(x0))
+
     def encode_dist(self, x, x0=None):
         """(mu, logvar) of the full latent [z, c]; without x0 a frame is its own context."""
         x = as_image_tensor(x)
-        x0 = x if x0 is None else as_image_tensor(x0)
-        mu_z, logvar_z = self.head(self.encoder(torch.cat([x, x0], 1)))  # (B, 6, 84, 84) -> (B, z_dim)
-        mu_c, logvar_c = self.context_dist(x0)
+        mu_z, logvar_z, mu_c, logvar_c = self.posteriors(x, x if x0 is None else as_image_tensor(x0))
         return torch.cat([mu_z, mu_c], 1), torch.cat([logvar_z, logvar_c], 1)  # (B, latent_dim)
-
-    def decode_mean(self, latent):
-        return self.decoder(latent)
 
     def sample_prior(self, x0, n=None, generator=None):
         """One latent [z ~ N(0, I), c(x0)] per context frame; n > 1 with a single x0 repeats it."""
@@ -305,23 +283,21 @@ class ConditionalVAE(ImageVAE):
 
     def loss(self, batch):
         x, x0 = as_image_tensor(batch["image"]), as_image_tensor(batch["x0"])
-        mu_z, logvar_z = self.head(self.encoder(torch.cat([x, x0], 1)))  # (B, 6, 84, 84) -> (B, z_dim)
-        mu_c, logvar_c = self.context_dist(x0)
+        mu_z, logvar_z, mu_c, logvar_c = self.posteriors(x, x0)
         z, c = reparameterize(mu_z, logvar_z), reparameterize(mu_c, logvar_c)
         log_lik_x = reconstruction_log_lik(x, self.decoder(torch.cat([z, c], 1)), self.sigma_x)
         log_lik_x0 = reconstruction_log_lik(x0, self.context_decoder(c), self.sigma_x)
         kl_z, kl_c = gaussian_kl(mu_z, logvar_z), gaussian_kl(mu_c, logvar_c)
         loss = conditional_elbo_loss(log_lik_x, kl_z, log_lik_x0, kl_c, self.beta)
-        return loss, {"loss": loss.item(), "log_lik": log_lik_x.mean().item(), "log_lik_x0": log_lik_x0.mean().item(),
-                      "kl_z": kl_z.mean().item(), "kl_c": kl_c.mean().item()}
+        terms = {"log_lik": log_lik_x, "log_lik_x0": log_lik_x0, "kl_z": kl_z, "kl_c": kl_c}
+        return loss, {"loss": loss.item(), **{k: v.mean().item() for k, v in terms.items()}}
 
 
-# --- Skew-Fit density estimate ----------------------------------------------------------------
 @torch.no_grad()
 def skew_log_p(model, x, K: int = 10, generator=None):
-    """Importance-sampled log p^(x) (Skew-Fit, Pong et al. 2020) -> (B,), for every model here
-    (ConditionalVAE: the frame is its own context):
-    log p^(x) = logmeanexp_k [log p(x|z_k) + log p(z_k) - log q(z_k|x)],  z_k ~ q(z|x), k = 1..K."""
+    """Importance-sampled log p^(x) (Skew-Fit, Pong et al. 2020) -> (B,), for every model here (a
+    ConditionalVAE's frame is its own context): log p^(x) = logmeanexp_k [log p(x|z_k) + log p(z_k) -
+    log q(z_k|x)], z_k ~ q(z|x), k = 1..K."""
     x = as_image_tensor(x)
     mu, logvar = model.encode_dist(x)
     terms = []
@@ -340,9 +316,8 @@ class AffineState(nn.Module):
         super().__init__()
         n = len(state_mean)
         self.linear = nn.Linear(n, n)
-        with torch.no_grad():
-            self.linear.weight.copy_(torch.eye(n))
-            self.linear.bias.zero_()
+        nn.init.eye_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
         self.register_buffer("state_mean", torch.as_tensor(np.asarray(state_mean), dtype=torch.float32))
         self.register_buffer("state_std", torch.as_tensor(np.asarray(state_std), dtype=torch.float32))
 
@@ -361,11 +336,10 @@ SKELETON = {"reacher": (("base", "elbow"), ("elbow", "tip")), "pusher": (),
 
 
 class PhysicsLayer(nn.Module):
-    """The non-trainable f_E of Eq. (5): forward kinematics -> camera projection -> Gaussian maps:
-    pixel = (u/w, v/w) with [u, v, w]^T = P [x, y, z, 1]^T, u the column and v the row, origin at the
-    image's top-left corner, so pixel (r, c) has its centre at (c + 0.5, r + 0.5). One map per key
-    point, exp(-d^2 / (2 sigma_px^2)) with peak 1, then one per SKELETON link (d = distance to the
-    projected segment). Everything is a buffer or a constant: no trainable parameters."""
+    """The non-trainable f_E of Eq. (5): forward kinematics -> camera projection pixel = (u/w, v/w),
+    [u, v, w]^T = P [x, y, z, 1]^T (u the column, v the row, pixel (r, c) centred at (c + 0.5, r + 0.5))
+    -> a Gaussian map exp(-d^2 / (2 sigma_px^2)) per key point, then one per SKELETON link (d = distance
+    to the projected segment). Only buffers and constants: no trainable parameters."""
 
     def __init__(self, physics, camera_matrix, sigma_px: float = 1.5, size: int = IMAGE_SIZE):
         super().__init__()
@@ -375,7 +349,6 @@ class PhysicsLayer(nn.Module):
         self.register_buffer("grid", torch.arange(size, dtype=torch.float32) + 0.5)  # pixel centres
         self.keypoint_names = names = list(physics.keypoint_names)
         self.links = [(names.index(a), names.index(b)) for a, b in SKELETON.get(physics.name, ())]
-        self.num_keypoints = len(names)
         self.num_maps = len(names) + len(self.links)
 
     def project(self, points):
@@ -395,8 +368,7 @@ class PhysicsLayer(nn.Module):
         """(B, K, 2) pixels -> (B, L, H, W): Gaussian of the distance to each projected link."""
         a = pixels[:, [i for i, _ in self.links]][..., None, None, :]  # (B, L, 1, 1, 2)
         b = pixels[:, [j for _, j in self.links]][..., None, None, :]
-        gu, gv = torch.meshgrid(self.grid, self.grid, indexing="xy")  # (H, W) column, row centres
-        g = torch.stack([gu, gv], -1)  # (H, W, 2)
+        g = torch.stack(torch.meshgrid(self.grid, self.grid, indexing="xy"), -1)  # (H, W, 2): column, row
         ab = b - a
         t = (((g - a) * ab).sum(-1) / ab.pow(2).sum(-1).clamp_min(1e-6)).clamp(0, 1)  # (B, L, H, W)
         d2 = (g - a - t[..., None] * ab).pow(2).sum(-1)
@@ -411,34 +383,29 @@ class PhysicsLayer(nn.Module):
 
 
 class Renderer(nn.Module):
-    """Trainable painter: [key-point maps (K), z_E broadcast (dim_E)] -> RGB (B, 3, 84, 84), in a
-    sub-pixel layout (Shi et al. 2016) so a CPU can afford it: the 84x84 maps are folded losslessly
-    into 4K channels at 42x42 (pixel_unshuffle), a small U-Net works at 42 and 21 (receptive field
-    ~ +-16 px at 84, enough to paint each part at its size around its key point), and 12 output
-    channels at 42x42 unfold into the 3 x 84 x 84 image (pixel_shuffle). ~13 M multiply-adds a frame."""
+    """Trainable painter: [key-point maps (K), z_E broadcast (dim_E)] -> RGB (B, 3, 84, 84), sub-pixel
+    (Shi et al. 2016) so that a CPU can afford it (~13 M multiply-adds a frame): pixel_unshuffle folds the
+    maps into 4K channels at 42x42, a small U-Net works at 42 and 21 (receptive field ~ +-16 px at 84,
+    enough to paint each part at its size around its key point), pixel_shuffle unfolds 12 channels to RGB."""
 
     def __init__(self, num_maps: int, dim_E: int, width: int = 16):
         super().__init__()
-        c_in = 4 * num_maps + dim_E
-        self.down1 = nn.Conv2d(c_in, width, 3, 1, 1)       # (B, 16, 42, 42)
-        self.down2 = nn.Conv2d(width, 32, 3, 2, 1)         # (B, 32, 21, 21)
-        self.mid = nn.Conv2d(32, 32, 3, 1, 2, dilation=2)  # (B, 32, 21, 21)
-        self.up = nn.ConvTranspose2d(32, width, 4, 2, 1)   # (B, 16, 42, 42)
-        self.out = nn.Conv2d(2 * width, 12, 1)             # (B, 12, 42, 42)
-        # The static scene (table, walls, fixed arm base) in the same folded layout: a conv net is
-        # translation-equivariant and cannot know where the table edges are, a learned background
-        # can. Objects are then painted as residuals around their key points.
+        self.down1 = nn.Conv2d(4 * num_maps + dim_E, width, 3, 1, 1)  # (B, 16, 42, 42)
+        self.down2 = nn.Conv2d(width, 32, 3, 2, 1)                    # (B, 32, 21, 21)
+        self.mid = nn.Conv2d(32, 32, 3, 1, 2, dilation=2)             # (B, 32, 21, 21)
+        self.up = nn.ConvTranspose2d(32, width, 4, 2, 1)              # (B, 16, 42, 42)
+        self.out = nn.Conv2d(2 * width, 12, 1)                        # (B, 12, 42, 42)
+        # The static scene (table, walls, arm base), folded alike: a translation-equivariant conv net
+        # cannot know where the table edges are, a learned background can; objects are residuals on it.
         self.background = nn.Parameter(torch.zeros(1, 12, 42, 42))
-        # z_E enters with zero weights: it is then used only if it explains something the key points
-        # do not (nothing, in these fixed-appearance scenes), so q(z_E|x) can stay at the prior and
-        # prior samples are not tinted by an out-of-distribution z_E.
+        # z_E enters with zero weights, used only for what the key points do not explain (nothing, in
+        # these fixed-appearance scenes): q(z_E|x) can stay at the prior, prior samples are not tinted.
         with torch.no_grad():
             self.down1.weight[:, 4 * num_maps:].zero_()
 
     def forward(self, maps, z_E):
         h0 = F_nn.pixel_unshuffle(maps, 2)  # (B, M, 84, 84) -> (B, 4M, 42, 42), M maps
-        B, _, H, W = h0.shape
-        zmap = z_E[:, :, None, None].expand(B, z_E.shape[1], H, W)  # (B, dim_E) -> (B, dim_E, 42, 42)
+        zmap = z_E[:, :, None, None].expand(-1, -1, *h0.shape[2:])  # (B, dim_E) -> (B, dim_E, 42, 42)
         h0 = torch.cat([h0, zmap], 1)  # (B, 4M + dim_E, 42, 42)
         h1 = F_nn.relu(self.down1(h0))
         h2 = F_nn.relu(self.down2(h1))
@@ -460,8 +427,7 @@ class P3Decoder(nn.Module):
         self.renderer = Renderer(self.physics_layer.num_maps, dim_E)
 
     def forward(self, z_I, z_E, action=None, k: int = 0, with_next: bool = False):
-        """Image after k control steps; with_next=True returns (x_hat_t, x_hat_t+1) from one
-        batched renderer call (k = 0 and k = 1), which is how the ELBOs use it."""
+        """Image after k control steps; with_next: (x_hat_t, x_hat_t+1) from one batched renderer call."""
         y = self.f_I_theta(z_I)
         if not with_next:
             return self.renderer(self.physics_layer(self.physics.rollout(y, action, k)), z_E)
@@ -472,43 +438,35 @@ class P3Decoder(nn.Module):
 
 
 class P3VAE(ImageVAE):
-    """Enhanced p3-VAE, Eqs. (5)-(10) and Algorithm 1. Latent z = [z_I, z_E]: z_I (dim_I =
-    physics.state_dim) is the frame's physical state in normalised units, z_E (dim_E) the appearance
-    rest. Encoder: shared conv E, head f_I -> (mu_I, logvar_I) (Eq. 6), head f_E([E(x), mu_I]) ->
-    (mu_E, logvar_E) (Eq. 7). Decoder: P3Decoder (Eq. 5). Weights alpha, lam, w_constraint, w_ode,
-    w_next: see p3vae_objective. train_vae draws labelled_share of each batch from the labelled frames."""
+    """Enhanced p3-VAE, Eqs. (5)-(10) and Algorithm 1: z = [z_I, z_E], z_I (dim_I = physics.state_dim)
+    the frame's physical state in normalised units, z_E (dim_E) the appearance rest. Weights alpha, lam,
+    w_*: see p3vae_objective; train_vae draws labelled_share of each batch from the labelled frames."""
 
     def __init__(self, env_name, camera_matrix, state_mean, state_std, dim_E: int = 4,
-                 sigma_px: float = 1.5, sigma_x: float = SIGMA_X, alpha: float = 0.5,
-                 lam: float = 1e4, w_constraint: float = 10.0, w_ode: float = 10.0,
-                 w_next: float = 1.0, labelled_share: float = 0.5):
+                 sigma_px: float = 1.5, sigma_x: float = SIGMA_X, alpha: float = 0.5, lam: float = 1e4,
+                 w_constraint: float = 10.0, w_ode: float = 10.0, w_energy: float = 10.0, w_next: float = 1.0,
+                 labelled_share: float = 0.5):
         super().__init__()
         physics = physics_module.PHYSICS[env_name]
         object.__setattr__(self, "physics", physics)  # shared task model, not a trainable submodule
-        self.env_name = env_name
-        self.dim_I, self.dim_E = physics.state_dim, dim_E
+        self.env_name, self.dim_I, self.dim_E = env_name, physics.state_dim, dim_E
         self.latent_dim = self.dim_I + dim_E
-        self.sigma_x, self.alpha, self.lam = sigma_x, alpha, lam
-        self.w_constraint, self.w_ode, self.w_next = w_constraint, w_ode, w_next
-        self.labelled_share = labelled_share
+        self.sigma_x, self.alpha, self.lam, self.labelled_share = sigma_x, alpha, lam, labelled_share
+        self.w_constraint, self.w_ode, self.w_energy, self.w_next = w_constraint, w_ode, w_energy, w_next
         self.encoder = ConvEncoder(3)
-        feat, n_coord = self.encoder.feature_dim, self.encoder.coord_dim
-        # f_I reads only E's soft-argmax key points (with the global features too it memorises the
-        # labelled frames); f_E reads all of E(x) and mu_I. An MLP, not a linear map: joint angles
-        # are non-linear (atan2) in key-point positions.
-        self.f_I_body = nn.Sequential(nn.Linear(n_coord, 128), nn.ELU())
+        # f_I reads only E's soft-argmax key points (with the global features it memorises the labelled
+        # frames), by an MLP: joint angles are non-linear (atan2) in them. f_E reads all of E(x) and mu_I.
+        self.f_I_body = nn.Sequential(nn.Linear(self.encoder.coord_dim, 128), nn.ELU())
         self.f_I = GaussianHead(128, self.dim_I)
-        # Start q(z_I|x) narrow (sigma 0.05 std): a small part drawn more than its own size away
-        # costs the same whatever the distance, so from a wide start (KL pulls sigma to 1 while the
-        # renderer is still blank) the likelihood has no gradient to narrow it again.
+        # Start q(z_I|x) narrow (sigma 0.05 std): a part drawn more than its size away costs the same at any
+        # distance, so from a wide start (KL pulls sigma to 1, the renderer still blank) nothing narrows it.
         with torch.no_grad():
             self.f_I.logvar.weight.mul_(0.1)
             self.f_I.logvar.bias.fill_(2.0 * math.log(0.05))
-        self.f_E = nn.Sequential(nn.Linear(feat + self.dim_I, 128), nn.ReLU())
+        self.f_E = nn.Sequential(nn.Linear(self.encoder.feature_dim + self.dim_I, 128), nn.ReLU())
         self.f_E_head = GaussianHead(128, dim_E)
         self.decoder = P3Decoder(physics, camera_matrix, state_mean, state_std, dim_E, sigma_px)
 
-    # --- encoder, Eqs. (6)-(7) ---
     def encode_I(self, h):
         return self.f_I(self.f_I_body(h[:, :self.encoder.coord_dim]))  # Eq. (6): mu_I, logvar_I
 
@@ -522,12 +480,8 @@ class P3VAE(ImageVAE):
         mu_E, logvar_E = self.encode_E(h, mu_I)
         return torch.cat([mu_I, mu_E], 1), torch.cat([logvar_I, logvar_E], 1)  # (B, dim_I + dim_E)
 
-    # --- decoder, Eq. (5) ---
-    def f_I_theta(self, z_I):
-        return self.decoder.f_I_theta(z_I)
-
     def physical_state(self, z):
-        return self.f_I_theta(z[:, :self.dim_I])
+        return self.decoder.f_I_theta(z[:, :self.dim_I])  # f_I^theta(z_I)
 
     def normalise(self, state):
         return self.decoder.f_I_theta.normalise(torch.as_tensor(state, dtype=torch.float32))
@@ -536,71 +490,52 @@ class P3VAE(ImageVAE):
         """k = 0: the frame of z; k = 1: the next frame after action a (F = one RK4 control step)."""
         return self.decoder(z[:, :self.dim_I], z[:, self.dim_I:], action, k)
 
-    def decoder_params_detached(self):
-        """The decoder's parameters cut from the graph, for U's stop-gradient (buffers as they are)."""
-        params = {n: p.detach() for n, p in self.decoder.named_parameters()}
-        params.update(dict(self.decoder.named_buffers()))
-        return params
-
     def loss(self, batch):
         return p3vae_objective(self, batch)
 
 
 def _decode_terms(decode_fn, model, x, z_I, z_E, x_next, action):
-    """Shared by L and U: log p(x_t|z) and, given (x_next, action), the next-frame term
-    log p(x_{t+1} | F_1[f_I^theta(z_I), a_t], z_E) of Eq. (5) with k = 1 (else None). The same latent
-    explains the pair (x_t, x_{t+1}) given a_t, so the sum of the two is still an ELBO's likelihood:
-    a physics-consistent z_I must also predict the next frame."""
-    if x_next is None:
-        return reconstruction_log_lik(x, decode_fn(z_I, z_E), model.sigma_x), None
+    """For L and U: log p(x_t|z) and log p(x_{t+1} | F_1[f_I^theta(z_I), a_t], z_E) (Eq. 5 with k = 1), from
+    one batched decoder call. One latent explains the pair given a_t, so their sum is still an ELBO's
+    likelihood: a physics-consistent z_I must also predict the next frame."""
     x_hat, x_hat_next = decode_fn(z_I, z_E, action, 0, True)
     return (reconstruction_log_lik(x, x_hat, model.sigma_x),
             reconstruction_log_lik(x_next, x_hat_next, model.sigma_x))
 
 
-def supervised_elbo(model, x, z_I_star, x_next=None, action=None, h=None):
+def supervised_elbo(model, x, z_I_star, x_next, action, h=None):
     """L(x, z_I*), Eq. (8) -> ((B,), info):
     E_{q(z_E|x,z_I*)}[log p(x|z_I*, z_E) + log p(z_I*) + log p(z_E) - log q(z_E|x,z_I*)]
-    = log p(x|z_I*, z_E) + log p(z_I*) - KL(q(z_E|x, z_I*) || N(0, I)), one sample of z_E.
-    With (x_next, action) the likelihood adds w_next x the next-frame term (_decode_terms).
-    This term trains the decoder (f_I^theta and the renderer): U stops its gradient there."""
+    = log p(x|z_I*, z_E) + log p(z_I*) - KL(q(z_E|x, z_I*) || N(0, I)), one sample of z_E, plus w_next x
+    the next-frame term (_decode_terms). L trains the decoder (f_I^theta, renderer); U does not."""
     h = model.encoder(x) if h is None else h
     mu_E, logvar_E = model.encode_E(h, z_I_star)
     z_E = reparameterize(mu_E, logvar_E)
     log_lik, log_lik_next = _decode_terms(model.decoder, model, x, z_I_star, z_E, x_next, action)
     kl_E = gaussian_kl(mu_E, logvar_E)
-    elbo = log_lik + std_normal_log_prob(z_I_star) - kl_E
-    info = {"L_log_lik": log_lik, "L_kl_E": kl_E}
-    if log_lik_next is not None:
-        elbo = elbo + model.w_next * log_lik_next
-        info["L_log_lik_next"] = log_lik_next
-    return elbo, info
+    elbo = log_lik + std_normal_log_prob(z_I_star) - kl_E + model.w_next * log_lik_next
+    return elbo, {"L_log_lik": log_lik, "L_kl_E": kl_E, "L_log_lik_next": log_lik_next}
 
 
-def unsupervised_elbo(model, x, x_next=None, action=None, h=None):
+def unsupervised_elbo(model, x, x_next, action, h=None):
     """U(x), Eq. (9) -> ((B,), info): E_q[log p(x|z_I, z_E) + log p(z_I) + log p(z_E) - log q(z_I, z_E|x)]
-    = log p(x|z_I, z_E) - KL(q(z_I|x)||N(0,I)) - KL(q(z_E|x, mu_I)||N(0,I)), one sample of (z_I, z_E).
-    With (x_next, action) the likelihood adds w_next x the next-frame term (_decode_terms).
-    Stop-gradient (p3VAE): the decoder runs through torch.func.functional_call with its parameters
-    detached, so U never updates f_I^theta or the renderer, while its gradient still reaches the
-    encoder through z_I and z_E (the decoder's graph w.r.t. its inputs is kept)."""
+    = log p(x|z_I, z_E) - KL(q(z_I|x)||N(0,I)) - KL(q(z_E|x, mu_I)||N(0,I)), one sample of (z_I, z_E),
+    plus w_next x the next-frame term. Stop-gradient (p3VAE): the decoder runs with its parameters
+    detached (functional_call), so U never updates f_I^theta or the renderer but still trains the encoder."""
     h = model.encoder(x) if h is None else h
     mu_I, logvar_I = model.encode_I(h)
     mu_E, logvar_E = model.encode_E(h, mu_I)
     z_I, z_E = reparameterize(mu_I, logvar_I), reparameterize(mu_E, logvar_E)
-    params = model.decoder_params_detached()
+    params = {n: p.detach() for n, p in model.decoder.named_parameters()}
+    params.update(dict(model.decoder.named_buffers()))
 
     def decode_sg(*args):
         return functional_call(model.decoder, params, args)
 
     log_lik, log_lik_next = _decode_terms(decode_sg, model, x, z_I, z_E, x_next, action)
     kl_I, kl_E = gaussian_kl(mu_I, logvar_I), gaussian_kl(mu_E, logvar_E)
-    elbo = log_lik - kl_I - kl_E
-    info = {"U_log_lik": log_lik, "U_kl_I": kl_I, "U_kl_E": kl_E}
-    if log_lik_next is not None:
-        elbo = elbo + model.w_next * log_lik_next
-        info["U_log_lik_next"] = log_lik_next
-    return elbo, info
+    elbo = log_lik - kl_I - kl_E + model.w_next * log_lik_next
+    return elbo, {"U_log_lik": log_lik, "U_kl_I": kl_I, "U_kl_E": kl_E, "U_log_lik_next": log_lik_next}
 
 
 def label_regression_loss(mu_I, z_I_star):
@@ -610,71 +545,66 @@ def label_regression_loss(mu_I, z_I_star):
 
 
 def physics_loss(model, z_I, mu_I_t, mu_I_next, action):
-    """Physics loss P_tau of Algorithm 1, line 7 -> (loss, info):
-    w_constraint * constraint_loss(f_I^theta(z_I))  (named violations of the decoded state, z_I ~ q)
-    + w_ode * ODE consistency ||mu_I(x_{t+1}) - RK4(mu_I(x_t), a_t)||^2 on real consecutive frames,
-    in normalised units (each component divided by its data std) so that the puck, the hand and the
-    joints weigh alike. Both from physics.py (constraint_loss, ode_consistency_loss)."""
-    ph, f = model.physics, model.f_I_theta
+    """Physics loss P_tau of Alg. 1, line 7 -> (loss, info), from physics.py; every term reaches f_I^theta
+    on labelled and unlabelled frames alike:
+      w_constraint * constraint_loss(f_I^theta(z_I)), named violations of the decoded state, z_I ~ q;
+    + w_ode * ||f_I^theta(mu_I(x_{t+1})) - RK4(f_I^theta(mu_I(x_t)), a_t)||^2 on real consecutive frames,
+      each component over its data std so that puck, hand and joints weigh alike (ode_consistency_loss);
+    + w_energy * energy_loss on the same pairs, Sec. 4.3's conservation-law bounds (joint or hand speed
+      within the actuator's step; puck no farther than the hand pushing it; cube rising only when held)."""
+    ph, f = model.physics, model.decoder.f_I_theta
+    y_t, y_next = f(mu_I_t), f(mu_I_next)
     constraint = physics_module.constraint_loss(ph, f(z_I))
-    std = model.decoder.f_I_theta.state_std
-    ode = physics_module.ode_consistency_loss(ph, f(mu_I_t), action, f(mu_I_next), scale=std)
-    loss = model.w_constraint * constraint + model.w_ode * ode
-    return loss, {"constraint": constraint.item(), "ode": ode.item()}
+    ode = physics_module.ode_consistency_loss(ph, y_t, action, y_next, scale=f.state_std)
+    energy = physics_module.energy_loss(ph, y_t, y_next)
+    loss = model.w_constraint * constraint + model.w_ode * ode + model.w_energy * energy
+    return loss, {"constraint": constraint.item(), "ode": ode.item(), "energy": energy.item()}
 
 
 def p3vae_objective(model, batch):
-    """L_Enhanced, Eq. (10), as a loss to minimise (per-sample means instead of sums, so the value
-    does not depend on how many labelled frames a batch holds) -> (loss, info):
-      - alpha * mean_s L(x, z_I*) - (1 - alpha) * mean_u U(x) + lambda * mean_s L_c
-      + physics loss (Alg. 1, l.7): w_constraint * constraint + w_ode * ODE consistency.
-    L and U include the next-frame term (Eq. 5 with k = 1) when the batch has next_image/action.
-    Weights (defaults of P3VAE) and why:
-      alpha = 0.5 with half of every batch drawn from the labelled 10% (train_vae's labelled_share):
-        equal weight per frame; L is the only term that trains the decoder (U's gradient to it is
-        stopped), so it must not be drowned by the 90% unlabelled frames.
-      lambda = 1e4: L_c is in normalised units^2 (sum over dim_I), the log-likelihoods are sums over
-        21168 pixel values with 1/sigma_x^2 = 100, so their gradient on mu_I is far larger; a small
-        lambda lets U's gradient through a still-blank renderer drown L_c. With 1e4 the labels steer
-        mu_I while the renderer learns, then U refines it; an error of 0.01 std (~1.5 mm) costs
-        1 nat, like the image evidence for a sub-pixel shift.
-      w_constraint = 10, w_ode = 10: violations are zero on real frames, so these terms only act when
-        the encoder strays; 10 makes a 0.1-std ODE mismatch cost 0.1, a tie-breaker that does not
-        fight the labels where the smooth ODE models the contacts imperfectly.
+    """L_Enhanced, Eq. (10), to minimise -> (loss, info): -alpha mean_s L(x, z_I*) - (1 - alpha) mean_u U(x)
+    + lambda mean_s L_c + physics_loss, L and U with the next-frame term (Eq. 5, k = 1); means, not sums,
+    so the value does not depend on how many labelled frames a batch holds. Weights (defaults) and why:
+      alpha = 0.5 with half of every batch from the labelled 10% (labelled_share): equal weight per frame,
+        as L, the only ELBO term that trains the decoder, must not be drowned by the unlabelled frames.
+      lambda = 1e4: L_c is in normalised units^2 (sum over dim_I) while the log-likelihoods sum 21168 pixel
+        values at 1/sigma_x^2 = 100, so with a small lambda U's gradient through a still-blank renderer
+        drowns L_c; with 1e4 the labels steer mu_I while the renderer learns, then U refines it (an error
+        of 0.01 std, ~1.5 mm, costs 1 nat, like the image evidence for a sub-pixel shift).
+      w_constraint = w_ode = w_energy = 10: the terms are 0 on real frames and transitions, acting only
+        where the encoder strays; a 0.1-std ODE mismatch costs 0.1, a 1 mm violation (200 per metre) 2:
+        tie-breakers that do not fight the labels where the smooth ODE models the contacts imperfectly.
       w_next = 1: the next frame is a second observation of the same latent, weighted like x_t."""
-    x = as_image_tensor(batch["image"])
-    x1 = as_image_tensor(batch["next_image"])
+    x, x1 = as_image_tensor(batch["image"]), as_image_tensor(batch["next_image"])
     a = torch.as_tensor(batch["action"], dtype=torch.float32)
     lab = torch.as_tensor(batch["labelled"]).bool()
     state = torch.as_tensor(batch["state"], dtype=torch.float32)
     h = model.encoder(x)  # (B, feat), shared by L, U, L_c and the physics loss
     mu_I, logvar_I = model.encode_I(h)
-    info = {}
-    loss = torch.zeros(())
+    terms, loss = {}, torch.zeros(())  # terms: the (B,) tensors whose batch means info reports
     if lab.any():
         z_star = model.normalise(state[lab])  # (B_s, dim_I) labels z_I*
         L, L_info = supervised_elbo(model, x[lab], z_star, x1[lab], a[lab], h=h[lab])
         L_c = label_regression_loss(mu_I[lab], z_star)
         loss = loss - model.alpha * L.mean() + model.lam * L_c.mean()
-        info.update({"L": L.mean().item(), "L_c": L_c.mean().item(), **{k: v.mean().item() for k, v in L_info.items()}})
+        terms.update(L=L, L_c=L_c, **L_info)
     if (~lab).any():
         U, U_info = unsupervised_elbo(model, x[~lab], x1[~lab], a[~lab], h=h[~lab])
         loss = loss - (1.0 - model.alpha) * U.mean()
-        info.update({"U": U.mean().item(), **{k: v.mean().item() for k, v in U_info.items()}})
+        terms.update(U=U, **U_info)
     # Alg. 1, l.7: physics loss on z_I ~ q(z_I|x) and on consecutive real frames (x_t, x_{t+1})
     mu_I_next = model.encode_I(model.encoder(x1))[0]
     z_I = reparameterize(mu_I, logvar_I)
     phys, phys_info = physics_loss(model, z_I, mu_I, mu_I_next, a)
     loss = loss + phys
-    info.update(phys_info)
-    info["loss"] = loss.item()
+    info = {k: v.mean().item() for k, v in terms.items()}
+    info.update(phys_info, loss=loss.item())
     return loss, info
 
 
 def build_vae(method, env_name, camera_matrix, states, dim_E=2):
-    """The image model of one method of pirig.METHODS; every latent method gets the p3-VAE's
-    latent size |z_I| + dim_E (6 / 6 / 9 for reacher / pusher / pickplace at dim_E = 2).
-    states: (N, S) simulator states of the training frames (the p3-VAE's normaliser)."""
+    """The image model of one method of pirig.METHODS, each with the p3-VAE's latent size |z_I| + dim_E
+    (6 / 6 / 9 for reacher / pusher / pickplace at dim_E = 2); states (N, S): the p3-VAE's normaliser."""
     latent_dim = physics_module.PHYSICS[env_name].state_dim + dim_E
     if method == "pirig":
         mean, std = state_normaliser(states)
@@ -693,9 +623,8 @@ def prepare_data(data, labelled_fraction: float = 0.1, seed: int = 0):
     n = len(data["image"])
     rng = np.random.default_rng(seed)
     if "labelled" not in data:
-        lab = np.zeros(n, bool)
-        lab[rng.choice(n, max(1, int(round(labelled_fraction * n))), replace=False)] = True
-        data["labelled"] = lab
+        data["labelled"] = np.zeros(n, bool)
+        data["labelled"][rng.choice(n, max(1, int(round(labelled_fraction * n))), replace=False)] = True
     if "x0_index" not in data:
         starts = data.get("episode_start", np.r_[True, np.zeros(n - 1, bool)]).copy()
         starts[0] = True
@@ -709,12 +638,10 @@ def state_normaliser(states, min_std: float = 1e-3):
     return states.mean(0).astype(np.float32), np.maximum(states.std(0), min_std).astype(np.float32)
 
 
-BATCH_KEYS = ("image", "next_image", "action", "state", "next_state", "labelled")
-
-
 def make_batch(data, idx):
     """Rows idx of a prepared data dict -> dict of torch tensors (images stay uint8)."""
-    batch = {k: torch.as_tensor(data[k][idx]) for k in BATCH_KEYS if k in data}
+    keys = ("image", "next_image", "action", "state", "next_state", "labelled")
+    batch = {k: torch.as_tensor(data[k][idx]) for k in keys if k in data}
     batch["x0"] = torch.as_tensor(data["image"][data["x0_index"][idx]])
     return batch
 
@@ -733,9 +660,8 @@ def batch_indices(data, batch_size, rng, labelled_share=None):
 
 def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print,
               seed: int = 0, max_seconds: float | None = None):
-    """Adam on model.loss over prepared data (see prepare_data) -> history (one dict per epoch).
-    Progress line per epoch: epoch, mean loss terms, images/s. max_seconds stops early (checked
-    after every batch), so a demo can give each model a wall-clock budget."""
+    """Adam on model.loss over prepared data -> history (one dict per epoch, logged with images/s);
+    max_seconds stops early (checked after every batch), so a demo can give each model a time budget."""
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
     rng = np.random.default_rng(seed)
@@ -755,7 +681,8 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
             if max_seconds is not None and time.time() - t_start > max_seconds:
                 break
         row = {k: v / max(count, 1) for k, v in sums.items()}
-        row.update(epoch=epoch, images_per_s=n_img / max(time.time() - t0, 1e-9), seconds=time.time() - t_start)
+        row.update(epoch=epoch, images_per_s=n_img / max(time.time() - t0, 1e-9),
+                   seconds=time.time() - t_start)
         history.append(row)
         if log is not None:
             terms = " ".join(f"{k} {row[k]:.4g}" for k in sorted(sums))
@@ -767,42 +694,38 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
 
 
 # --- Demo (plumbing): python vae.py --demo ENV ------------------------------------------------
-def _arg(default, help):
-    """A dataclass field with its --help line (as agent.arg; this module does not import agent)."""
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class DemoConfig:
     """Options of `python vae.py --demo ENV`. The models are the pipeline's (build_vae, dim_E = 2)."""
-    out: str = _arg("", "folder for the PNGs (default: vae_demo_<env> in the current directory)")
-    frames: int = _arg(4000, "training frames from envs.collect")
-    test_frames: int = _arg(500, "held-out frames (later episodes of the same random exploration)")
-    labelled_fraction: float = _arg(0.1, "share of training frames that keep their state label")
-    seconds_beta: float = _arg(60.0, "wall-clock training budget of the beta-VAE (RIG); 0: untrained")
-    seconds_cvae: float = _arg(60.0, "wall-clock training budget of the CC-VAE (CC-RIG); 0: untrained")
-    seconds_p3: float = _arg(150.0, "wall-clock training budget of the p3-VAE (PI-RIG); 0: untrained")
-    batch_size: int = _arg(32, "training batch size")
-    epochs: int = _arg(1000, "upper bound on the epochs of each model; the budgets stop training first")
-    prior_samples: int = _arg(1000, "p3-VAE prior draws for the valid share")
-    sir_candidates: int = _arg(100, "prior candidates N per draw of the physics filter (SIR)")
-    seed: int = _arg(0, "seed of data collection, labels and training")
+    out: str = arg("", "folder for the PNGs (default: vae_demo_<env> in the current directory)")
+    frames: int = arg(4000, "training frames from envs.collect")
+    test_frames: int = arg(500, "held-out frames (later episodes of the same random exploration)")
+    labelled_fraction: float = arg(0.1, "share of training frames that keep their state label")
+    seconds_beta: float = arg(60.0, "wall-clock training budget of the beta-VAE (RIG); 0: untrained")
+    seconds_cvae: float = arg(60.0, "wall-clock training budget of the CC-VAE (CC-RIG); 0: untrained")
+    seconds_p3: float = arg(150.0, "wall-clock training budget of the p3-VAE (PI-RIG); 0: untrained")
+    batch_size: int = arg(32, "training batch size")
+    epochs: int = arg(1000, "upper bound on the epochs of each model; the budgets stop training first")
+    prior_samples: int = arg(1000, "p3-VAE prior draws for the valid share")
+    sir_candidates: int = arg(100, "prior candidates N per draw of the physics filter (SIR)")
+    seed: int = arg(0, "seed of data collection, labels and training")
 
 
 def save_grid(path, rows, labels):
     """Tile rows of n frames ((n, 3, 84, 84) float tensors or (n, 84, 84, 3) uint8) into one PNG."""
     import matplotlib.pyplot as plt
 
-    rows = [(r.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy() if torch.is_tensor(r) else r for r in rows]
+    rows = [(r.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy() if torch.is_tensor(r) else r
+            for r in rows]
     plt.imsave(path, np.concatenate([np.concatenate(list(r), 1) for r in rows], 0))
     print(f"{path}, rows from the top: " + "; ".join(labels))
 
 
 @torch.no_grad()
 def run_demo(env_name: str, cfg: DemoConfig):
-    """Train the pipeline's three image models on one env's random-exploration frames; print the
-    p3-VAE's z_I readout on held-out frames and the valid share of its prior samples without and
-    with the physics filter; write reconstructions.png and prior_samples.png (rows of 8 frames)."""
+    """Train the pipeline's three image models on one env's exploration frames; print the p3-VAE's z_I
+    readout on held-out frames and the valid share of its prior samples without and with the physics
+    filter; write reconstructions.png and prior_samples.png (rows of 8 frames)."""
     import envs
 
     torch.manual_seed(cfg.seed)
@@ -810,29 +733,27 @@ def run_demo(env_name: str, cfg: DemoConfig):
     torch.set_num_threads(1)
     out = cfg.out or f"vae_demo_{env_name}"
     os.makedirs(out, exist_ok=True)
-    env, t0 = envs.make(env_name), time.time()
-    data = prepare_data(envs.collect(env, cfg.frames, rng), cfg.labelled_fraction, cfg.seed)
-    test = prepare_data(envs.collect(env, cfg.test_frames, rng))
-    print(f"collected {cfg.frames} + {cfg.test_frames} frames in {time.time() - t0:.1f} s")
-    models = {}
-    for method, seconds in (("rig", cfg.seconds_beta), ("ccrig", cfg.seconds_cvae), ("pirig", cfg.seconds_p3)):
-        models[method] = build_vae(method, env_name, env.camera_matrix(), data["state"])
-        if seconds > 0:
+    env, expert = envs.make(env_name), physics_module.PHYSICS[env_name].act
+    data = prepare_data(envs.collect(env, cfg.frames, rng, expert), cfg.labelled_fraction, cfg.seed)
+    test = prepare_data(envs.collect(env, cfg.test_frames, rng, expert))
+    models = []
+    for method, budget in (("rig", cfg.seconds_beta), ("ccrig", cfg.seconds_cvae), ("pirig", cfg.seconds_p3)):
+        models.append(build_vae(method, env_name, env.camera_matrix(), data["state"]))
+        if budget > 0:
             with torch.enable_grad():
-                train_vae(models[method], data, cfg.epochs, cfg.batch_size, seed=cfg.seed, max_seconds=seconds)
-    beta, cvae, p3 = models["rig"], models["ccrig"], models["pirig"]
-
+                train_vae(models[-1], data, cfg.epochs, cfg.batch_size, seed=cfg.seed, max_seconds=budget)
+    beta, cvae, p3 = models
     # (a) z_I readout on held-out frames: f_I^theta(mu_I(x)) against the simulator state
-    y_hat = p3.physical_state(p3.encode(test["image"])).numpy()
-    err = np.abs(y_hat - test["state"]).mean(0)  # (S,) mean absolute error per state component
-    print(f"(a) p3-VAE z_I readout f_I^theta(mu_I(x)) on {cfg.test_frames} held-out frames, mean absolute error "
-          "(m; rad for joints): " + ", ".join(f"{n} {e:.4f}" for n, e in zip(p3.physics.state_names, err)))
-    # (b) physically valid share of prior samples, without and with the physics filter: per draw,
-    # N prior candidates, ONE kept with probability proportional to P(f_I^theta(z_I)) (SIR, not top-1)
+    mae = np.abs(p3.physical_state(p3.encode(test["image"])).numpy() - test["state"]).mean(0)  # (S,)
+    mae = ", ".join(f"{n} {e:.4f}" for n, e in zip(p3.physics.state_names, mae))
+    print(f"(a) p3-VAE z_I readout f_I^theta(mu_I(x)) on {cfg.test_frames} held-out frames, mean absolute "
+          f"error (m; rad for joints): {mae}")
+    # (b) valid share of prior samples without and with the physics filter: per draw, N prior candidates,
+    # ONE kept with probability ~ P(f_I^theta(z_I)) (SIR, not top-1; uniform if all N have P = 0)
     z_raw, n, N = p3.sample_prior(cfg.prior_samples), cfg.prior_samples, cfg.sir_candidates
     z = p3.sample_prior(n * N).view(n, N, -1)
     w = p3.physics.validity(p3.physical_state(z.flatten(0, 1))).view(n, N)
-    z_sir = z[torch.arange(n), torch.multinomial(w.clamp_min(0) + 1e-12, 1).squeeze(1)]  # all-zero rows: uniform
+    z_sir = z[torch.arange(n), torch.multinomial(w.clamp_min(0) + 1e-12, 1).squeeze(1)]
     valid = [np.mean(env.is_valid(p3.physical_state(z).numpy())) for z in (z_raw, z_sir)]
     print(f"(b) valid share of p3-VAE prior samples (env.is_valid of f_I^theta(z_I)): {valid[0]:.3f} "
           f"without filter, {valid[1]:.3f} with the physics filter (SIR over N = {cfg.sir_candidates})")
