@@ -340,8 +340,9 @@ def parse_args(argv):
     p = OneLineParser(description="Run every comparison of the PI-RIG paper and write the report.")
     p.add_argument("--quick", action="store_true", help="tiny budget: all envs x methods, 1 seed, minutes")
     p.add_argument("--budget", choices=sorted(BUDGETS), default=None, help="named budget (--quick = --budget quick)")
-    p.add_argument("--envs", nargs="+", default=list(envs.ENVS), help=f"subset of {' '.join(envs.ENVS)}")
-    p.add_argument("--methods", nargs="+", default=list(pirig.METHODS), help=f"subset of {' '.join(pirig.METHODS)}")
+    p.add_argument("--envs", nargs="+", default=list(envs.ENVS), choices=envs.ENVS, help="subset of the envs")
+    p.add_argument("--methods", nargs="+", default=list(pirig.METHODS), choices=pirig.METHODS,
+                   help="subset of the methods")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default: 0 1 2; --quick: 0)")
     p.add_argument("--epochs", type=int, default=None, help="override the budget's RL epochs")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs, one torch thread each")
@@ -349,12 +350,6 @@ def parse_args(argv):
     p.add_argument("--shard", default=None, help="i/n: run only the i-th of n slices of the runs")
     p.add_argument("--report-only", action="store_true", help="only aggregate the finished runs under --out")
     args = p.parse_args(argv)
-    bad_env = [e for e in args.envs if e not in envs.ENVS]
-    bad_method = [m for m in args.methods if m not in pirig.METHODS]
-    if bad_env:
-        p.exit(2, f"run_all.py: unknown env {' '.join(bad_env)}; valid envs: {', '.join(envs.ENVS)}\n")
-    if bad_method:
-        p.exit(2, f"run_all.py: unknown method {' '.join(bad_method)}; valid methods: {', '.join(pirig.METHODS)}\n")
     if args.workers < 1:
         p.exit(2, "run_all.py: --workers must be >= 1\n")
     if args.epochs is not None and args.epochs < 1:

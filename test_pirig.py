@@ -1280,8 +1280,8 @@ def test_shards_cover_every_run_once():
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["--envs", "hopper"], "valid envs: reacher, pusher, pickplace"),
-    (["--methods", "her"], "valid methods: pirig, rig, skewfit, ccrig, oracle"),
+    (["--envs", "hopper"], "invalid choice: 'hopper' (choose from 'reacher', 'pusher', 'pickplace')"),
+    (["--methods", "her"], "invalid choice: 'her' (choose from 'pirig', 'rig', 'skewfit', 'ccrig', 'oracle')"),
     (["--shard", "3/2"], "--shard takes i/n"),
     (["--shard", "x"], "--shard takes i/n"),
 ])
