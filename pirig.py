@@ -526,7 +526,8 @@ def train_state_regressor(data, env, cfg, log=print):
             loss.backward()
             opt.step()
     model.eval()
-    states, valid = goal_validity(env, model, data["image"][test])
+    states = model.predict(data["image"][test])
+    valid = np.array([env.is_valid(s) for s in states])
     err = np.abs(states - data["state"][test]).mean(0)
     real_valid = float(valid[np.array([env.is_valid(s) for s in data["state"][test]])].mean())
     names = envs.SCENE[env.name]["state_names"]
@@ -558,13 +559,6 @@ def prepare_shared(env_name, cfg, log=print):
     log(f"[{env_name}/seed{cfg.seed}] collecting {cfg.n_collect} frames, training the validity judge")
     validity_judge(env, collect_dataset(env, cfg), cfg, log)
     env.close()
-
-
-def goal_validity(env, regressor, images):
-    """States read off imagined goal images by the judge, and which of them env.is_valid accepts."""
-    states = regressor.predict(images)
-    valid = np.array([env.is_valid(s) for s in states])
-    return states, valid
 
 
 def save_goal_grid(images, valid, path, n=32, cols=8):
@@ -702,7 +696,7 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
     judge = validity_judge(env, data, cfg, log=lambda s: log(f"[{tag}] {s}"))
     with torch.no_grad():
         images = space.model.decode(space.imagined(cfg.validity_goals, data))  # (n, 3, 84, 84)
-    _, valid = goal_validity(env, judge["model"], images)
+    valid = np.array([env.is_valid(s) for s in judge["model"].predict(images)])  # states read off the images
     log(f"[{tag}] goal validity rate {valid.mean():.3f} of {len(valid)} imagined goals")
     if out_dir:
         save_goal_grid(images, valid, os.path.join(out_dir, "imagined_goals.png"))
@@ -735,29 +729,16 @@ def load_run(run_dir):
 
 def watch(run_dir, n_goals=3, out=None):
     """GIF of the trained policy on the first evaluation goals, each frame beside its goal image."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    from PIL import Image  # Pillow comes with matplotlib
     env, cfg, space, agent = load_run(run_dir)
     goals, goal_images = evaluation_goals(env, cfg)
     clips = []
     for i in range(min(n_goals, len(goals))):
         frames = []
         eval_episode(env, space, agent, goals[i], goal_images[i], seeds_of(cfg).eval_reset + i, frames)
-        clips += [(f, goal_images[i]) for f in frames]
-    fig, (ax_now, ax_goal) = plt.subplots(1, 2, figsize=(4, 2.2))
-    ims = [ax.imshow(clips[0][k]) for ax, k in ((ax_now, 0), (ax_goal, 1))]
-    for ax, t in ((ax_now, "policy"), (ax_goal, "goal")):
-        ax.set_title(t, fontsize=8), ax.axis("off")
-
-    def show(k):
-        ims[0].set_data(clips[k][0]), ims[1].set_data(clips[k][1])
-        return ims
-
+        clips += [Image.fromarray(np.concatenate([f, goal_images[i]], 1)) for f in frames]  # (84, 168, 3)
     out = out or os.path.join(run_dir, "watch.gif")
-    FuncAnimation(fig, show, frames=len(clips), blit=True).save(out, writer=PillowWriter(fps=10))
-    plt.close(fig)
+    clips[0].save(out, save_all=True, append_images=clips[1:], duration=100, loop=0)  # 10 frames/s
     env.close()
     return out
 
