@@ -3,10 +3,10 @@
 Implements the goal-conditioned Q-learning of the paper's Section 3.1: the Bellman error L_Q of Eq. (2),
 with TD3's clipped double-Q target standing in for the max over a'. The actor and the twin critics take
 [observation, goal], true states (Oracle) or VAE latents (RIG, Skew-Fit, CC-RIG, PI-RIG); the caller
-passes the reward function and the "env" goal sampler to the buffer. Top to bottom: config, networks
-and `Normalizer`, the TD3 math, `TD3`, `HERBuffer`, the Oracle's goal. Two traps are flagged where
-they happen: time-limit truncation is not a terminal (`done` is the true terminal only, so a cut
-episode bootstraps), and target actions are clipped to the action box.
+passes the reward function and the "env" goal sampler to the buffer, so this module does not know
+which method it serves. Top to bottom: config, networks and `Normalizer`, the TD3 math, `TD3`,
+`HERBuffer`. Two traps are flagged where they happen: time-limit truncation is not a terminal
+(`done` is the true terminal only, so a cut episode bootstraps), and target actions are clipped.
 
 References
 - TD3: S. Fujimoto, H. van Hoof, D. Meger, "Addressing Function Approximation Error in
@@ -359,17 +359,3 @@ class HERBuffer:
             obs, ag = out if isinstance(out, tuple) else (out, out)
             self.obs[e, t] = np.asarray(obs, np.float32)
             self.achieved_goal[e, t] = np.asarray(ag, np.float32)
-
-
-# --------------------------------------------------------------------------- Oracle
-ORACLE_GOALS = ("object", "state")
-
-
-def oracle_goal_index(env, goal="object"):
-    """Which part of the env's goal vector the Oracle is given and rewarded on: "state", all of it
-    (s_g = [hand, object], reward -||s - s_g||); "object", env.object_index only (reward
-    -||object - object_g||, what Table 1 scores). With the hand in the goal the Oracle tends to settle
-    in the hand-only optimum on pusher and pick-and-place; the reacher's goal is its object (both equal)."""
-    if goal not in ORACLE_GOALS:
-        raise ValueError(f"oracle goal must be one of {', '.join(ORACLE_GOALS)}; got {goal!r}")
-    return env.object_index if goal == "object" else np.arange(env.goal_dim)

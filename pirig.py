@@ -38,7 +38,7 @@ import torch.nn as nn
 import envs
 import physics
 import vae
-from agent import TD3, HERBuffer, TD3Config, arg, oracle_goal_index
+from agent import TD3, HERBuffer, TD3Config, arg
 
 METHODS = ("pirig", "rig", "skewfit", "ccrig", "oracle")
 LATENT_METHODS = METHODS[:4]
@@ -46,15 +46,13 @@ LATENT_METHODS = METHODS[:4]
 
 @dataclass
 class Config:
-    """Budget and hyper-parameters of one run; every field is a flag of `python pirig.py`."""
-    # Fig. 1, stage 1: exploration data
+    """Budget and hyper-parameters of one run, in the order of Fig. 1's stages (data, VAE, RL,
+    evaluation); every field is a flag of `python pirig.py`."""
     n_collect: int = arg(10_000, "frames of exploration data for VAE training (RIG: 10k)")
     labelled_fraction: float = arg(0.1, "share of frames keeping their simulator state z_I* (Eq. 8)")
-    # stage 2: representation
     vae_epochs: int = arg(12, "passes of the VAE over the collected frames")
     vae_batch: int = arg(64, "VAE minibatch")
     dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims")
-    # stage 3: RL with imagined goals
     epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch")
     steps_per_epoch: int = arg(1000, "env steps per epoch")
     explore_starts: float = arg(0.5, "share of training episodes from env.reset(explore=True)")
@@ -64,7 +62,6 @@ class Config:
     skew_pool: int = arg(1000, "replay frames scored by p^(x) at each Skew-Fit retrain")
     skew_retrain_every: int = arg(3, "epochs between Skew-Fit's online VAE retrains")
     skew_retrain_steps: int = arg(100, "gradient steps of one Skew-Fit retrain")
-    # stage 4: evaluation
     eval_goals: int = arg(10, "fixed evaluation goals (the same for every method)")
     eval_seed: int = arg(10_000, "seed of the evaluation goals and resets, separate from training")
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate")
@@ -75,12 +72,10 @@ class Config:
     td3: TD3Config = field(default_factory=TD3Config, metadata=dict(help="the agent (agent.py)"))
 
 
-# ----------------------------------------------------------------------------------------------
-# Seeds: every seed of a run is named here
-# ----------------------------------------------------------------------------------------------
+# --- Seeds: every seed of a run is named here -------------------------------------------------
 @dataclass(frozen=True)
 class Seeds:
-    run: int         # numpy's and torch's global state, the training rng, torch's prior-draw generator
+    run: int         # torch's global state (the VAE's, and TD3's initial weights), the training rng, prior draws
     data: int        # stage 1: the exploration data (shared by every method of an env and seed)
     judge: int       # the validity judge's split and initialisation
     agent: int       # TD3's exploration noise
@@ -101,9 +96,7 @@ def seed_everything(seed):
     torch.manual_seed(seed)
 
 
-# ----------------------------------------------------------------------------------------------
-# Plumbing: atomic files (an interrupted run never leaves a half-written result)
-# ----------------------------------------------------------------------------------------------
+# --- Plumbing: atomic files (an interrupted run never leaves a half-written result) -----------
 def write_atomic(path, data):
     """Write bytes or str to path through a temporary file and a rename."""
     tmp = f"{path}.tmp{os.getpid()}"
@@ -116,15 +109,6 @@ def save_torch_atomic(obj, path):
     """torch.save of plain tensors, numbers and dicts (loadable with weights_only=True), atomically."""
     buf = io.BytesIO()
     torch.save(obj, buf)
-    write_atomic(path, buf.getvalue())
-
-
-def save_png(fig, path, dpi=110):
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    plt.close(fig)
     write_atomic(path, buf.getvalue())
 
 
@@ -148,9 +132,7 @@ def cached(path, make, load, save):
     return obj
 
 
-# ----------------------------------------------------------------------------------------------
-# Stages 1-2: data and the method's VAE
-# ----------------------------------------------------------------------------------------------
+# --- Stages 1-2: data and the method's VAE ----------------------------------------------------
 def collect_dataset(env, cfg):
     """Fig. 1 stage 1: exploration frames with their states; cached per (env, seed)."""
     def make():
@@ -177,14 +159,7 @@ def fit_vae(method, env, data, cfg, log=print):
     return model, vae.train_vae(model, vae_data, cfg.vae_epochs, cfg.vae_batch, seed=cfg.seed, log=log)
 
 
-def latent_reward(achieved_goal, goal):
-    """RIG's reward -||z - z_g||_2 in the latent space (vectorised over leading dims)."""
-    return -np.linalg.norm(np.asarray(achieved_goal) - np.asarray(goal), axis=-1)
-
-
-# ----------------------------------------------------------------------------------------------
-# Stage 3: goal samplers
-# ----------------------------------------------------------------------------------------------
+# --- Stage 3: goal samplers -------------------------------------------------------------------
 def sir_draw(weights, rng):
     """Sec. 4.4 step 4: one index drawn with probability proportional to `weights`
     (sampling-importance-resampling); all-zero weights fall back to a uniform draw."""
@@ -216,14 +191,11 @@ def pirig_scores(model, z, z_now, horizon):
 
 def pirig_goal(model, z_now, n_candidates, horizon, rng, generator):
     """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps; one goal per row of z_now."""
-    single = np.ndim(z_now) == 1
-    z_now = np.atleast_2d(z_now)  # (D,) -> (1, D)
-    B = len(z_now)
+    B = len(z_now)  # (B, D) current latents
     z = model.sample_prior(B * n_candidates, generator=generator).reshape(B, n_candidates, -1)  # step 1
     P, R = pirig_scores(model, z, z_now, horizon)                           # steps 2-3
     pick = [sir_draw(P[b] * R[b], rng) for b in range(B)]                   # step 4: prob. ~ P * R
-    goals = z[np.arange(B), pick].numpy()  # (B, D)
-    return goals[0] if single else goals
+    return z[np.arange(B), pick].numpy()  # (B, D)
 
 
 def skew_weights(log_p, alpha):
@@ -233,9 +205,7 @@ def skew_weights(log_p, alpha):
     return w / w.sum()
 
 
-# ----------------------------------------------------------------------------------------------
-# Stage 3: one goal space per method (everything that differs between the methods)
-# ----------------------------------------------------------------------------------------------
+# --- Stage 3: one goal space per method (everything that differs between the methods) ---------
 class GoalSpace:
     """RIG's goal space (Nair et al. 2018), the base of the latent methods.
 
@@ -271,7 +241,8 @@ class GoalSpace:
         return observation
 
     def reward(self, achieved_goal, goal):
-        return latent_reward(achieved_goal, goal)
+        """RIG's reward -||z - z_g||_2 in the latent space (vectorised over leading dims)."""
+        return -np.linalg.norm(np.asarray(achieved_goal) - np.asarray(goal), axis=-1)
 
     def begin_epoch(self, seeds, explore):
         """Called with the reset seeds and exploration-start flags of the epoch's episodes."""
@@ -404,14 +375,18 @@ class SkewFitGoals(GoalSpace):
 
 
 class OracleGoals(GoalSpace):
-    """Oracle: true states; its goal is the part of the true goal Config.oracle_goal selects,
-    its reward -||achieved - goal|| on that part (env.compute_reward)."""
+    """Oracle: true states. Config.oracle_goal picks the part of the true goal it is given and
+    rewarded on (env.compute_reward): "object", env.object_index only (what Table 1 scores), or
+    "state", all of it, s_g = [hand, object] (then it settles in the hand-only optimum on the
+    pusher and pick-and-place); the reacher's goal is its object either way."""
 
     latent = False
 
     def __init__(self, env, model, cfg, rng, generator):
         super().__init__(env, model, cfg, rng, generator)
-        self.gi = oracle_goal_index(env, cfg.oracle_goal)  # the part of the true goal it is given
+        if cfg.oracle_goal not in ("object", "state"):
+            raise ValueError(f"oracle_goal must be 'object' or 'state', got {cfg.oracle_goal!r}")
+        self.gi = env.object_index if cfg.oracle_goal == "object" else np.arange(env.goal_dim)
         self.obs_dim, self.goal_dim = env.state_dim, len(self.gi)
         self.pool = np.stack([env.sample_goal(rng)[self.gi] for _ in range(10_000)]).astype(np.float32)
 
@@ -434,16 +409,12 @@ class OracleGoals(GoalSpace):
         return obs["desired_goal"][self.gi]
 
 
-GOAL_SPACES = {"pirig": PIRIGGoals, "rig": GoalSpace, "skewfit": SkewFitGoals, "ccrig": CCRIGGoals,
-               "oracle": OracleGoals}
+GOAL_SPACES = dict(pirig=PIRIGGoals, rig=GoalSpace, skewfit=SkewFitGoals, ccrig=CCRIGGoals, oracle=OracleGoals)
 
 
-# ----------------------------------------------------------------------------------------------
-# Stage 4: evaluation
-# ----------------------------------------------------------------------------------------------
+# --- Stage 4: evaluation ----------------------------------------------------------------------
 def evaluation_goals(env, cfg):
-    """The fixed evaluation goals and their images: a function of (env, eval_seed, seed) only,
-    so every method of one seed is evaluated on the same goals."""
+    """The fixed evaluation goals and their images, the same for every method of one seed."""
     rng = np.random.default_rng(list(seeds_of(cfg).eval_goals))
     goals = np.stack([env.sample_goal(rng) for _ in range(cfg.eval_goals)])
     images = np.stack([env.render_goal(g) for g in goals])  # (E, 84, 84, 3) uint8
@@ -483,14 +454,14 @@ def evaluate(env, space, agent, eval_goals, seeds):
 
 
 class StateRegressor(nn.Module):
-    """Independent judge of imagined goals: a conv net trained on real frames with simulator
-    labels (normalised states); it shares nothing with any method's VAE."""
+    """Independent judge of imagined goals: a conv net trained on labelled real frames, sharing
+    nothing with any method's VAE; it predicts normalised states."""
 
     def __init__(self, state_mean, state_std):
         super().__init__()
         self.encoder = vae.ConvEncoder(3)
         self.head = nn.Linear(self.encoder.feature_dim, len(state_mean))
-        self.register_buffer("mean", torch.as_tensor(state_mean))
+        self.register_buffer("mean", torch.as_tensor(state_mean))  # de-normalisation: state = mean + std * out
         self.register_buffer("std", torch.as_tensor(state_std))
 
     def forward(self, x):
@@ -509,9 +480,8 @@ def train_state_regressor(data, env, cfg, log=print):
     seed = seeds_of(cfg).judge
     seed_everything(seed)
     rng = np.random.default_rng(seed)
-    n = len(data["image"])
-    perm = rng.permutation(n)
-    test, train = perm[: n // 10], perm[n // 10:]
+    perm = rng.permutation(len(data["image"]))
+    test, train = perm[: len(perm) // 10], perm[len(perm) // 10:]
     mean, std = vae.state_normaliser(data["state"][train])
     model = StateRegressor(mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
@@ -554,7 +524,6 @@ def validity_judge(env, data, cfg, log=print):
 
 def prepare_shared(env_name, cfg, log=print):
     """Fill cfg.cache_dir with what every method of one (env, seed) shares: data and judge."""
-    torch.set_num_threads(1)
     env = envs.make(env_name)
     log(f"[{env_name}/seed{cfg.seed}] collecting {cfg.n_collect} frames, training the validity judge")
     validity_judge(env, collect_dataset(env, cfg), cfg, log)
@@ -564,7 +533,7 @@ def prepare_shared(env_name, cfg, log=print):
 def save_goal_grid(images, valid, path, n=32, cols=8):
     """PNG grid of the first n imagined goals (B, 3, 84, 84) in [0, 1], each framed green (valid)
     or red (invalid) by a 3-pixel border."""
-    import matplotlib.pyplot as plt
+    from PIL import Image  # Pillow comes with matplotlib
     n = min(n, len(images))
     tiles = np.ones((-(-n // cols) * cols, 90, 90, 3), np.float32)  # blank tiles pad the last row
     for k in range(n):
@@ -572,13 +541,11 @@ def save_goal_grid(images, valid, path, n=32, cols=8):
         tiles[k, 3:87, 3:87] = np.asarray(images[k]).transpose(1, 2, 0)  # (3, 84, 84) -> (84, 84, 3)
     rows = tiles.reshape(-1, cols, 90, 90, 3).transpose(0, 2, 1, 3, 4)  # (R, 90, C, 90, 3)
     buf = io.BytesIO()
-    plt.imsave(buf, rows.reshape(rows.shape[0] * 90, cols * 90, 3), format="png")
+    Image.fromarray((rows.reshape(rows.shape[0] * 90, cols * 90, 3) * 255 + 0.5).astype(np.uint8)).save(buf, "png")
     write_atomic(path, buf.getvalue())
 
 
-# ----------------------------------------------------------------------------------------------
-# The pipeline
-# ----------------------------------------------------------------------------------------------
+# --- The pipeline -----------------------------------------------------------------------------
 def train(env_name, method, cfg=None, out_dir=None, log=print):
     """Fig. 1 for one (env, method, seed): data -> VAE -> RL with the method's goals -> evaluation.
 
@@ -704,14 +671,12 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
                 judge_real_valid_rate=judge["real_valid_rate"])
 
 
-# ----------------------------------------------------------------------------------------------
-# Looking at a trained policy, and the command line (plumbing)
-# ----------------------------------------------------------------------------------------------
+# --- Looking at a trained policy, and the command line (plumbing) -----------------------------
 def load_run(run_dir):
     """Rebuild (env, cfg, goal space, agent) of a finished run from its plain files."""
     with open(os.path.join(run_dir, "final.json")) as f:
         final = json.load(f)
-    c = dict(final["config"])
+    c = final["config"]
     td3 = {f.name: c["td3"][f.name] for f in dataclasses.fields(TD3Config) if f.name in c["td3"]}
     cfg = Config(**{**{f.name: c[f.name] for f in dataclasses.fields(Config) if f.name in c},
                     "td3": TD3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in td3.items()})})

@@ -17,6 +17,7 @@ This module contains no algorithm code: it calls pirig.train.
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import math
 import multiprocessing as mp
@@ -24,10 +25,14 @@ import os
 import sys
 import time
 
+import matplotlib
 import numpy as np
 
 import envs
 import pirig
+
+matplotlib.use("Agg")  # files only, no window
+import matplotlib.pyplot as plt  # noqa: E402
 
 # Table 1 of the paper (VAE, image, object distance); None where the paper prints N/A
 PAPER_TABLE1 = {
@@ -93,9 +98,7 @@ def shard(runs, i, n):
     return runs[i::n]
 
 
-# ----------------------------------------------------------------------------------------------
-# Running (plumbing): one process per run, one torch thread each
-# ----------------------------------------------------------------------------------------------
+# --- Running (plumbing): one process per run, one torch thread each ---------------------------
 def _worker(job):
     """Run one job in a worker process; its log goes to the console and to the run's log.txt."""
     kind, run, budget, out, epochs = job
@@ -149,9 +152,7 @@ def execute(runs, budget, out, workers, epochs=None):
                 pool.join()
 
 
-# ----------------------------------------------------------------------------------------------
-# The report: Table 1, learning curves, goal validity
-# ----------------------------------------------------------------------------------------------
+# --- The report: Table 1, learning curves, goal validity --------------------------------------
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
@@ -202,12 +203,17 @@ def load_results(out):
     return res
 
 
+def save_png(fig, path, dpi=110):
+    """Save a matplotlib figure as PNG atomically and close it."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    pirig.write_atomic(path, buf.getvalue())
+
+
 def plot_curves(res, env_name, path):
     """Final object distance vs epoch (the paper's Figs. 2-4) and final hand distance, mean and
     95% CI band per method."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     for ax, key, label in zip(axes, ("object_distance", "hand_distance"),
                               ("final object distance (m)", "final hand distance (m)")):
@@ -229,14 +235,11 @@ def plot_curves(res, env_name, path):
     axes[1].set_title("hand")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    pirig.save_png(fig, path)
+    save_png(fig, path)
 
 
 def plot_validity(res, path):
     """Goal validity rate of the imagined goals, per env and method (beyond the paper)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     methods = [m for m in pirig.LATENT_METHODS if any((e, m) in res for e in envs.ENVS)]
     env_names = [e for e in envs.ENVS if any((e, m) in res for m in methods)]
     fig, ax = plt.subplots(figsize=(5.5, 3.2))
@@ -251,7 +254,7 @@ def plot_validity(res, path):
     if methods:
         ax.legend(fontsize=8)
     fig.tight_layout()
-    pirig.save_png(fig, path)
+    save_png(fig, path)
 
 
 def report(out):
@@ -326,9 +329,7 @@ def report(out):
     return os.path.join(out, "report.md")
 
 
-# ----------------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------------
+# --- Command line -----------------------------------------------------------------------------
 class OneLineParser(argparse.ArgumentParser):
     """Bad arguments end in one line that lists the valid values, not a usage block."""
 

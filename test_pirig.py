@@ -301,11 +301,17 @@ def test_object_index_selects_what_the_object_distance_measures(all_envs, name):
 
 
 def test_object_oracle_is_given_and_rewarded_on_the_object_part_only():
-    env = envs.make("pusher")
-    assert list(agent.oracle_goal_index(env, "object")) == [2, 3]  # the puck of [hand, puck]
-    assert list(agent.oracle_goal_index(env, "state")) == [0, 1, 2, 3]
-    with pytest.raises(ValueError, match="object, state"):
-        agent.oracle_goal_index(env, "hand")
+    env, rng = envs.make("pusher"), np.random.default_rng(0)
+    obj = pirig.OracleGoals(env, None, pirig.Config(), rng, None)
+    whole = pirig.OracleGoals(env, None, pirig.Config(oracle_goal="state"), rng, None)
+    assert list(obj.gi) == [2, 3] and list(whole.gi) == [0, 1, 2, 3]  # the puck of [hand, puck]
+    obs, _ = env.reset(seed=0)
+    ag, g = obs["achieved_goal"], obs["desired_goal"]
+    np.testing.assert_allclose(obj.episode_goal(0, obs), g[2:4])
+    np.testing.assert_allclose(obj.reward(ag[2:4], g[2:4]), -np.linalg.norm(ag[2:4] - g[2:4]), rtol=1e-6)
+    assert obj.env_goals(5, rng).shape == (5, 2)
+    with pytest.raises(ValueError, match="'object' or 'state'"):
+        pirig.OracleGoals(env, None, pirig.Config(oracle_goal="hand"), rng, None)
     env.close()
 
 
@@ -1168,7 +1174,7 @@ def test_pirig_goal_draws_proportional_to_P_times_R():
     model = _KnownScoresModel(P, R)
     rng = np.random.default_rng(1)
     n = 6000
-    draws = [int(pirig.pirig_goal(model, np.zeros(1, np.float32), 4, 10, rng, None)[0]) for _ in range(n)]
+    draws = [int(pirig.pirig_goal(model, np.zeros((1, 1), np.float32), 4, 10, rng, None)[0, 0]) for _ in range(n)]
     freq = np.bincount(draws, minlength=4) / n
     np.testing.assert_allclose(freq, P * R / (P * R).sum(), atol=0.03)
 
