@@ -797,14 +797,14 @@ def collect(env, n, rng, expert, reset_every=100, log=print):
     S, A, H = env.state_dim, env.action_dim, IMAGE_SIZE
     spec = {"image": ((H, H, 3), np.uint8), "state": ((S,), np.float32), "velocity": ((S,), np.float32)}
     data = {p + k: np.empty((n, *shape), dt) for k, (shape, dt) in spec.items() for p in ("", "next_")}
-    data.update(action=np.empty((n, A), np.float32), episode_start=np.zeros(n, bool))
+    data.update(action=np.empty((n, A), np.float32), episode_start=np.arange(n) % reset_every == 0)
     t0 = last_log = time.time()
     for i in range(n):
         if i % reset_every == 0:  # a new segment
             env.set_state(_exploration_start(env, rng))
             scripted, goal, sticky, flip = rng.random() < 0.5, env.sample_goal(rng), rng.uniform(-1, 1, A), 0
+            goal_state = env.goal_to_state(goal)
             now = (env.render(), env.get_state(), env.state_velocity())
-            data["episode_start"][i] = True
         if not scripted:
             if rng.random() < 0.3:  # sticky: keep the action for ~3 steps on average
                 sticky = rng.uniform(-1, 1, A)
@@ -812,7 +812,8 @@ def collect(env, n, rng, expert, reset_every=100, log=print):
         else:
             if rng.random() < 0.02 or env._distances(env.goal_of(now[1]), goal)[0] < 0.02:  # reached: next
                 goal = env.sample_goal(rng)
-            a = expert(now[1], env.goal_to_state(goal)) + rng.normal(0, 0.3, A)
+                goal_state = env.goal_to_state(goal)
+            a = expert(now[1], goal_state) + rng.normal(0, 0.3, A)
             if env.name == "pickplace":
                 if flip == 0 and rng.random() < 0.04:
                     flip = int(rng.integers(2, 8))  # open (or close) for a few steps

@@ -29,7 +29,6 @@ import io
 import json
 import os
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -44,7 +43,7 @@ METHODS = ("pirig", "rig", "skewfit", "ccrig", "oracle")
 LATENT_METHODS = METHODS[:4]
 
 
-@dataclass
+@dataclasses.dataclass
 class Config:
     """Budget and hyper-parameters of one run, in the order of Fig. 1's stages (data, VAE, RL,
     evaluation); every field is a flag of `python pirig.py`."""
@@ -69,11 +68,11 @@ class Config:
     oracle_goal: str = arg("object", "the Oracle's goal: the 'object' part of the env goal, or the whole 'state'")
     seed: int = arg(0, "seed of the run; every other seed derives from it (seeds_of)")
     cache_dir: str = arg("", "folder caching the per-(env, seed) data and judge ('' = no cache)")
-    td3: TD3Config = field(default_factory=TD3Config, metadata=dict(help="the agent (agent.py)"))
+    td3: TD3Config = dataclasses.field(default_factory=TD3Config, metadata=dict(help="the agent (agent.py)"))
 
 
 # --- Seeds: every seed of a run is named here -------------------------------------------------
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Seeds:
     run: int         # torch's global state (the VAE's, and TD3's initial weights), the training rng, prior draws
     data: int        # stage 1: the exploration data (shared by every method of an env and seed)
@@ -213,7 +212,7 @@ class GoalSpace:
     an episode and HER's "env" relabel goals are prior samples z ~ N(0, I). Subclasses change only
     what differs for their method."""
 
-    latent = True   # does the agent work in a VAE's latent space (else true states)
+    latent = True   # does the agent work in a VAE's latent space (else true states, and no frames)
     images = False  # does the replay buffer keep the frames (Skew-Fit re-encodes them)
 
     def __init__(self, env, model, cfg, rng, generator):
@@ -591,7 +590,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         explore = rng.random(n_episodes) < cfg.explore_starts
         space.begin_epoch(seeds_ep, explore)
         for k, seed in enumerate(seeds_ep):
-            obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]))
+            obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]), render=space.latent)
             o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
             buffer.add_episode(o, ag, acts, goal, images=imgs)
             t_env += len(acts)
@@ -640,7 +639,7 @@ def run_episode(env, space, agent, k, obs, rng, random_steps=0):
             a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
         else:
             a = agent.explore(o[-1], goal)
-        obs, _, terminated, truncated, _ = env.step(a)  # obs = next_obs
+        obs, _, terminated, truncated, _ = env.step(a, render=space.latent)  # obs = next_obs
         o.append(space.observe(obs, x0))
         ag.append(space.achieved(obs, o[-1]))
         acts.append(a)

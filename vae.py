@@ -727,6 +727,7 @@ def run_demo(env_name: str, cfg: DemoConfig):
     readout on held-out frames and the valid share of its prior samples without and with the physics
     filter; write reconstructions.png and prior_samples.png (rows of 8 frames)."""
     import envs
+    from pirig import sir_draw  # lazy: pirig imports this module
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -748,12 +749,11 @@ def run_demo(env_name: str, cfg: DemoConfig):
     mae = ", ".join(f"{n} {e:.4f}" for n, e in zip(p3.physics.state_names, mae))
     print(f"(a) p3-VAE z_I readout f_I^theta(mu_I(x)) on {cfg.test_frames} held-out frames, mean absolute "
           f"error (m; rad for joints): {mae}")
-    # (b) valid share of prior samples without and with the physics filter: per draw, N prior candidates,
-    # ONE kept with probability ~ P(f_I^theta(z_I)) (SIR, not top-1; uniform if all N have P = 0)
+    # (b) valid share of prior samples without and with the physics filter: N candidates, ONE kept ~ P
     z_raw, n, N = p3.sample_prior(cfg.prior_samples), cfg.prior_samples, cfg.sir_candidates
     z = p3.sample_prior(n * N).view(n, N, -1)
     w = p3.physics.validity(p3.physical_state(z.flatten(0, 1))).view(n, N)
-    z_sir = z[torch.arange(n), torch.multinomial(w.clamp_min(0) + 1e-12, 1).squeeze(1)]
+    z_sir = z[torch.arange(n), [sir_draw(w_b, rng) for w_b in w.numpy()]]  # Sec. 4.4 step 4, R left out
     valid = [np.mean(env.is_valid(p3.physical_state(z).numpy())) for z in (z_raw, z_sir)]
     print(f"(b) valid share of p3-VAE prior samples (env.is_valid of f_I^theta(z_I)): {valid[0]:.3f} "
           f"without filter, {valid[1]:.3f} with the physics filter (SIR over N = {cfg.sir_candidates})")
