@@ -238,6 +238,16 @@ class GoalEnv:
         """Image of the scene set to `goal` (via goal_to_state); the running episode is unchanged."""
         return self.render(self.goal_to_state(goal))
 
+    def render_empty(self):
+        """The scene with its moving parts hidden (the geoms of every body but the world moved to
+        group 3, which the renderer does not draw): the image a decoder that draws no object gives."""
+        group = self.model.geom_group.copy()
+        self.model.geom_group[self.model.geom_bodyid > 0] = 3
+        try:
+            return self.render(self.nominal_state())
+        finally:
+            self.model.geom_group[:] = group
+
     def close(self):
         if self._renderer is not None:
             self._renderer.close()
@@ -364,6 +374,12 @@ class GoalEnv:
         v = self.violations(state)
         ok = np.all([np.asarray(x) <= VALID_TOL for x in v.values()], axis=0)
         return bool(ok) if np.ndim(ok) == 0 else ok
+
+    def nearest_valid(self, states):
+        """(N, S) states -> (N, S) valid states near them (the validity judge's projection): joints
+        into their limits and the tip by FK; hand and puck on the table and apart; the cube resting
+        on the table or held by closed pads, whichever is nearer."""
+        return self._nearest_valid(np.atleast_2d(np.asarray(states, np.float64))).astype(np.float32)
 
     def goal_to_state(self, goal):
         """A full state whose goal part is `goal` (valid for a valid goal)."""
@@ -492,6 +508,9 @@ class Reacher(GoalEnv):
     def sample_state(self, rng):
         return self._state_from_q(rng.uniform(*np.array(self.scene["joint_range"]).T))[0]
 
+    def _nearest_valid(self, s):
+        return self._state_from_q(np.clip(s[:, :2], *np.array(self.scene["joint_range"]).T))
+
     def sample_goal_state(self, rng):
         """Tip uniform over the joint-limited reachable set (rejection from the disc of radius L1 + L2)."""
         reach, base = sum(self.scene["link_lengths"]), np.asarray(self.scene["base_xy"])
@@ -595,6 +614,18 @@ class Pusher(GoalEnv):
 
     def sample_goal_state(self, rng):
         return self._sample(rng, self.scene["puck_goal_low"], self.scene["puck_goal_high"], 0.01)
+
+    def _nearest_valid(self, s):
+        sc, box = self.scene, self._puck_box()
+        gap = sc["hand_radius"] + sc["puck_radius"] + sc["contact_tol"] / 2
+        hand, puck = np.clip(s[:, :2], sc["hand_low"], sc["hand_high"]), np.clip(s[:, 2:4], *box)
+        d = puck - hand
+        n = np.linalg.norm(d, axis=-1, keepdims=True)
+        u = np.where(n > 1e-9, d / np.maximum(n, 1e-9), (0.0, 1.0))  # hand -> puck direction
+        puck = np.where(n < gap, np.clip(hand + gap * u, *box), puck)  # push the puck out of the hand
+        n = np.linalg.norm(puck - hand, axis=-1, keepdims=True)  # a wall stopped it: move the hand back
+        hand = np.where(n < gap, np.clip(puck - gap * u, sc["hand_low"], sc["hand_high"]), hand)
+        return np.concatenate([hand, puck], -1)
 
     def _keypoints(self, s):
         z = np.full((len(s), 1), self.scene["puck_height"] / 2)
@@ -745,6 +776,21 @@ class PickPlace(GoalEnv):
             return self._held(rng)
         return self._on_table(rng, s["cube_goal_low"][:2], s["cube_goal_high"][:2], grip=s["grip_range"][1])
 
+    def _nearest_valid(self, s):
+        sc, h = self.scene, self.scene["cube_half"]
+        hand = np.clip(s[:, :3], sc["hand_low"], sc["hand_high"])
+        grip = np.clip(s[:, 3:4], *sc["grip_range"])
+        cube_xy = np.clip(s[:, 4:6], np.add(sc["table_low"], h), np.subtract(sc["table_high"], h))
+        resting = np.concatenate([hand, grip, cube_xy, np.full_like(grip, sc["table_z"] + h)], -1)
+        held = np.concatenate([hand, np.full_like(grip, 2 * h), hand + (0.0, 0.0, sc["grasp_offset"])], -1)
+        near_held = np.sum((held - s) ** 2, -1) < np.sum((resting - s) ** 2, -1)
+        out = np.where(near_held[:, None], held, resting)
+        # A resting cube under the pads: lift the open hand above it (straight up, at its xy)
+        blocked = ~self.is_valid(out) & ~near_held
+        clear = sc["table_z"] + 2 * h + sc["pad_half"][2] + 0.005
+        out[blocked, 2], out[blocked, 3] = np.maximum(out[blocked, 2], clear), sc["grip_range"][1]
+        return out
+
     def _goal_to_state(self, goal):
         s = self.scene
         grip = 2 * s["cube_half"] if goal[5] > cube_rest_z(s) else s["grip_range"][1]  # lifted: held
@@ -837,23 +883,10 @@ def collect(env, n, rng, expert, reset_every=100, log=print):
 # CLI ----------------------------------------------------------------------------------------------
 def main(argv=None):
     args = sys.argv[1:] if argv is None else argv
-    if not args or set(args) - {"--show", "--bench"}:
-        print("usage: python envs.py [--show (write envs_show.png)] [--bench (steps/s with rendering)]")
+    if args != ["--bench"]:
+        print("usage: python envs.py --bench (steps/s with 84x84 rendering)")
         return 1
-    if "--show" in args:
-        from matplotlib.figure import Figure
-        fig, rng = Figure(figsize=(9.6, 3.4 * len(ENVS))), np.random.default_rng(0)
-        axes = fig.subplots(2 * len(ENVS), 6, subplot_kw=dict(xticks=[], yticks=[]))
-        for name, frames, goals in zip(ENVS, axes[0::2], axes[1::2]):  # per env: a row of each
-            env = make(name)
-            for top, bottom in zip(frames, goals):
-                top.imshow(env.render(env.sample_state(rng)))
-                bottom.imshow(env.render_goal(env.sample_goal(rng)))
-                top.set_title(f"{name} frame", fontsize=7)
-                bottom.set_title(f"{name} goal", fontsize=7)
-        fig.tight_layout()
-        fig.savefig("envs_show.png", dpi=120)
-    for name in ENVS if "--bench" in args else ():
+    for name in ENVS:
         env = make(name)
         env.reset(seed=0)  # creates the renderer outside the timing
         t0 = time.perf_counter()

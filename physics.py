@@ -129,7 +129,9 @@ def limit_stop(q, v, lo, hi, k):
 class TaskModel:
     """One task's physics (Sec. 4.5): state layout, smooth ODE, key points, violations, P and R.
     y has `ode_dim` components: the env's state layout first (`y[..., :state_dim]`), internal
-    variables a single frame does not show (pickplace: the cube's velocity) after them."""
+    variables a single frame does not show (pickplace: the cube's velocity) after them. z_I holds
+    the state components `z_index` (all of them, except the reacher's: its joint angles, the tip
+    following by forward kinematics); to_ode completes a z_I-sized state."""
 
     name = None
     keypoint_names = ()
@@ -138,6 +140,7 @@ class TaskModel:
         s = self.scene = envs.SCENE[self.name]
         self.state_names = tuple(s["state_names"])
         self.state_dim = self.ode_dim = len(self.state_names)
+        self.z_index = list(range(self.state_dim))
         self.action_dim, self.dt, self.horizon = s["action_dim"], s["dt"], s["max_episode_steps"]
         self.goal_index, self.substeps = list(s["goal_index"]), SUBSTEPS
         # R = exp(-d^2 / sigma^2), sigma = 2 x success threshold: R = 0.78 at the threshold, 0.37 at 2x.
@@ -233,6 +236,7 @@ def _toward(target, now, step):
 # ------------------------------------------------------------------ reacher
 class ReacherModel(TaskModel):
     """2-link planar arm. y = (q1, q2, tip_x, tip_y); tip = FK(q) is carried along by its Jacobian.
+    z_I = (q1, q2): to_ode draws the tip by FK, so a decoded state always has the tip its links reach.
 
     q_i' = limit_stop(q_i, a_i max_joint_step / dt, joint_range_i): the servo reaches the target
     clip(q + a max_joint_step, range) within one control step (env), so the step-averaged joint
@@ -246,6 +250,7 @@ class ReacherModel(TaskModel):
         super().__init__()
         l1, l2 = self.scene["link_lengths"]
         self.substeps = 2 * SUBSTEPS  # K_JOINT * v_max / 4 * h = 2.3 < 2.8 at h = 2.5 ms
+        self.z_index = [0, 1]
         self.weights = {"shoulder_range": W_LENGTH * (l1 + l2), "elbow_range": W_LENGTH * l2,
                         "tip_fk": W_LENGTH}
 
@@ -255,6 +260,10 @@ class ReacherModel(TaskModel):
         a1, a12 = q[:, 0], q[:, 0] + q[:, 1]
         elbow = base + l1 * torch.stack([torch.cos(a1), torch.sin(a1)], -1)
         return elbow, elbow + l2 * torch.stack([torch.cos(a12), torch.sin(a12)], -1)
+
+    def to_ode(self, state, velocity=None):
+        """(B, 2) joint angles -> (B, 4) with the FK tip; a (B, 4) state is left as it is."""
+        return state if state.shape[-1] == self.ode_dim else torch.cat([state, self.fk(state)[1]], -1)
 
     def dynamics(self, y, u):
         (l1, l2), s = self.scene["link_lengths"], self.scene
@@ -615,12 +624,12 @@ PHYSICS = {"reacher": ReacherModel(), "pusher": PusherModel(), "pickplace": Pick
 
 # ------------------------------------------------------------------ loss terms (Alg. 1, line 7)
 def ode_consistency_loss(model, y_t, u_t, y_next, scale=None):
-    """ODE consistency of Alg. 1, line 7: mean_B ||y_{t+1} - RK4(y_t, a_t)||^2 over
-    the state components, on REAL consecutive frames (x_t, a_t, x_{t+1}). y_t, y_next are (B,
-    state_dim) or (B, ode_dim); `scale` (state_dim,) divides each component (e.g. the data std)
-    so that metres and radians weigh alike; without it the units are m^2 / rad^2."""
-    S = model.state_dim
-    err = model.step(model.to_ode(y_t), u_t)[:, :S] - y_next[:, :S]
+    """ODE consistency of Alg. 1, line 7: mean_B ||y_{t+1} - RK4(y_t, a_t)||^2 over the
+    z_I components (model.z_index), on REAL consecutive frames (x_t, a_t, x_{t+1}). y_t, y_next are
+    z_I-sized, (B, state_dim) or (B, ode_dim); `scale` (len(z_index),) divides each component (e.g.
+    the data std) so that metres and radians weigh alike; without it the units are m^2 / rad^2."""
+    Z = model.z_index
+    err = model.step(model.to_ode(y_t), u_t)[:, Z] - model.to_ode(y_next)[:, Z]
     if scale is not None:
         err = err / scale
     return err.pow(2).sum(-1).mean()

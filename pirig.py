@@ -52,10 +52,17 @@ class Config:
     vae_epochs: int = arg(12, "passes of the VAE over the collected frames")
     vae_batch: int = arg(64, "VAE minibatch")
     dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims")
-    epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch")
+    epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch; 0: the VAE and its pictures only")
     steps_per_epoch: int = arg(1000, "env steps per epoch")
     explore_starts: float = arg(0.5, "share of training episodes from env.reset(explore=True)")
     n_candidates: int = arg(100, "N, candidates from p(z) per PI-RIG goal (Sec. 4.4 step 1)")
+    sampler: str = arg("PR", "PI-RIG's candidate weights: 'PR' (Eq. 11), 'P', 'R' or 'none' (p(z) alone)")
+    her_env_goals: str = arg("sampler", "PI-RIG's HER 'env' goals: 'sampler' (an Eq. 11 pool) or 'prior' (N(0, I))")
+    w_constraint: float = arg(10.0, "p3-VAE physics loss: weight of the constraint term (Alg. 1, l. 7)")
+    w_ode: float = arg(10.0, "p3-VAE physics loss: weight of the ODE-consistency term")
+    w_energy: float = arg(10.0, "p3-VAE physics loss: weight of the energy-bound term (Sec. 4.3)")
+    stop_gradient: bool = arg(True, "U(x) of Eq. (9) leaves the decoder alone (p3-VAE's stop-gradient)")
+    rig_labels: bool = arg(False, "RIG's beta-VAE also fits L_c on the labelled frames (labels without physics)")
     skew_alpha: float = arg(-1.0, "alpha of Skew-Fit's weights p^(x)^alpha")
     skew_K: int = arg(10, "importance samples of Skew-Fit's p^(x)")
     skew_pool: int = arg(1000, "replay frames scored by p^(x) at each Skew-Fit retrain")
@@ -64,7 +71,8 @@ class Config:
     eval_goals: int = arg(10, "fixed evaluation goals (the same for every method)")
     eval_seed: int = arg(10_000, "seed of the evaluation goals and resets, separate from training")
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate")
-    regressor_epochs: int = arg(8, "passes of the validity judge (state regressor) over the frames")
+    judge_frames: int = arg(2000, "exploration frames of the validity judge's own (the same at every budget)")
+    regressor_epochs: int = arg(8, "passes of the validity judge's state regressor over its frames")
     oracle_goal: str = arg("object", "the Oracle's goal: the 'object' part of the env goal, or the whole 'state'")
     seed: int = arg(0, "seed of the run; every other seed derives from it (seeds_of)")
     cache_dir: str = arg("", "folder caching the per-(env, seed) data and judge ('' = no cache)")
@@ -153,9 +161,15 @@ def collect_dataset(env, cfg):
 
 def fit_vae(method, env, data, cfg, log=print):
     """Fig. 1 stage 2: the method's image model trained on the exploration frames -> (model, history)."""
-    model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], cfg.dim_E)
+    model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], **vae_options(cfg))
     vae_data = vae.prepare_data(data, cfg.labelled_fraction, seed=cfg.seed)
     return model, vae.train_vae(model, vae_data, cfg.vae_epochs, cfg.vae_batch, seed=cfg.seed, log=log)
+
+
+def vae_options(cfg):
+    """The keyword arguments of vae.build_vae that a Config sets (latent size and the ablations)."""
+    return dict(dim_E=cfg.dim_E, physics_weights=(cfg.w_constraint, cfg.w_ode, cfg.w_energy),
+                stop_gradient=cfg.stop_gradient, rig_labels=cfg.rig_labels)
 
 
 # --- Stage 3: goal samplers -------------------------------------------------------------------
@@ -188,12 +202,18 @@ def pirig_scores(model, z, z_now, horizon):
     return P.reshape(B, N).numpy(), R.reshape(B, N).numpy()
 
 
-def pirig_goal(model, z_now, n_candidates, horizon, rng, generator):
-    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps; one goal per row of z_now."""
+SAMPLER_WEIGHTS = {"PR": lambda P, R: P * R, "P": lambda P, R: P, "R": lambda P, R: R,
+                   "none": lambda P, R: np.ones_like(P)}  # Config.sampler: Eq. (11) and its ablations
+
+
+def pirig_goal(model, z_now, n_candidates, horizon, rng, generator, weights="PR"):
+    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps; one goal per row of z_now.
+    weights (Config.sampler) names the step-4 weights: P * R, or an ablation's P, R or none."""
     B = len(z_now)  # (B, D) current latents
     z = model.sample_prior(B * n_candidates, generator=generator).reshape(B, n_candidates, -1)  # step 1
     P, R = pirig_scores(model, z, z_now, horizon)                           # steps 2-3
-    pick = [sir_draw(P[b] * R[b], rng) for b in range(B)]                   # step 4: prob. ~ P * R
+    w = SAMPLER_WEIGHTS[weights](P, R)
+    pick = [sir_draw(w[b], rng) for b in range(B)]                          # step 4: prob. ~ P * R
     return z[np.arange(B), pick].numpy()  # (B, D)
 
 
@@ -269,28 +289,47 @@ class GoalSpace:
 
 
 class PIRIGGoals(GoalSpace):
-    """PI-RIG: behaviour goals from Eq. (11), p(z) P(z) R(z | s_t), by Sec. 4.4's four steps."""
+    """PI-RIG: behaviour goals from Eq. (11), p(z) P(z) R(z | s_t), by Sec. 4.4's four steps, and
+    HER's "env" relabel goals from the same distribution: the last POOL behaviour goals, each an
+    Eq. (11) draw from its episode's start frame (Config.her_env_goals = "prior": N(0, I) as RIG)."""
+
+    POOL = 1000
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        for key, valid in (("sampler", SAMPLER_WEIGHTS), ("her_env_goals", ("sampler", "prior"))):
+            if getattr(self.cfg, key) not in valid:
+                raise ValueError(f"{key} must be one of {', '.join(valid)}, got {getattr(self.cfg, key)!r}")
+        self.pool = None
+
+    def sample(self, z_now):
+        """Eq. (11) goals, one per row of the current latents z_now."""
+        return pirig_goal(self.model, z_now, self.cfg.n_candidates, self.env.max_episode_steps, self.rng,
+                          self.generator, self.cfg.sampler)
 
     def begin_epoch(self, seeds, explore):
         # All of the epoch's goals in one batched RK4 rollout, each from its own first frame
         # (resets are seeded, so the frame is known before the episode runs)
         starts = np.stack([self.env.reset(seed=int(sd), explore=bool(ex))[0]["image"]
                            for sd, ex in zip(seeds, explore)])  # (n_episodes, 84, 84, 3)
-        self.goals = pirig_goal(self.model, self.encode(starts), self.cfg.n_candidates,
-                                self.env.max_episode_steps, self.rng, self.generator)
+        self.goals = self.sample(self.encode(starts))
+        if self.cfg.her_env_goals == "sampler":
+            self.pool = np.concatenate([self.goals, *([] if self.pool is None else [self.pool])])[:self.POOL]
 
     def episode_goal(self, k, obs):
         return self.goals[k]
+
+    def env_goals(self, n, rng):
+        if self.pool is None:
+            return super().env_goals(n, rng)
+        return self.pool[rng.integers(len(self.pool), size=n)]
 
     @torch.no_grad()
     def imagined(self, n, data):
         """Eq. (11) from the current states of n random real frames."""
         starts = data["image"][self.rng.choice(len(data["image"]), n)]
         z_now = self.model.encode(starts).numpy()
-        H = self.env.max_episode_steps
-        return torch.as_tensor(np.concatenate([
-            pirig_goal(self.model, z_now[i:i + 100], self.cfg.n_candidates, H, self.rng, self.generator)
-            for i in range(0, n, 100)]))
+        return torch.as_tensor(np.concatenate([self.sample(z_now[i:i + 100]) for i in range(0, n, 100)]))
 
 
 class CCRIGGoals(GoalSpace):
@@ -442,13 +481,18 @@ def eval_episode(env, space, agent, goal, x_goal, seed, frames=None):
 
 
 def evaluate(env, space, agent, eval_goals, seeds):
-    """Stage 4: the paper's metrics at the last step of one episode per fixed goal (means)."""
-    rows = []
+    """Stage 4: the paper's metrics at the last step of one episode per fixed goal (means), the share
+    of episodes whose object moved more than 1 cm, and the reference "not moved": the object distance
+    had the object stayed where the episode's (seeded) reset put it."""
+    rows, obj = [], env.object_index
     for i, (goal, x_g) in enumerate(zip(*eval_goals)):
+        start = env.reset(seed=seeds.eval_reset + i, goal=goal, render=False)[0]["achieved_goal"][obj]
         obs, info, z_T, z_g = eval_episode(env, space, agent, goal, x_g, seeds.eval_reset + i)
         rows.append(dict(object_distance=info["object_distance"], hand_distance=info["hand_distance"],
                          vae_distance=float(np.linalg.norm(z_T - z_g)) if space.latent else float("nan"),
-                         image_distance=image_distance(obs["image"], x_g), success=float(info["success"])))
+                         image_distance=image_distance(obs["image"], x_g), success=float(info["success"]),
+                         moved=float(np.linalg.norm(obs["achieved_goal"][obj] - start) > 0.01),  # > 1 cm
+                         not_moved_distance=float(np.linalg.norm(start - goal[obj]))))  # object left at its start
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
@@ -472,10 +516,56 @@ class StateRegressor(nn.Module):
         return torch.cat([self(x[i:i + 256]) * self.std + self.mean for i in range(0, len(x), 256)]).numpy()
 
 
+def lowpass_centred(images, sigma=2.0):
+    """Images (uint8 frames or decoded (B, 3, 84, 84)) through one Gaussian low-pass (sigma px, 13
+    taps, edges replicated) with each channel's mean removed -> (B, 3, 84, 84): what is left is where
+    the objects are, neither the blur a VAE adds nor a uniform tint of the background."""
+    x = vae.as_image_tensor(images)
+    k = torch.exp(-(torch.arange(13.0) - 6) ** 2 / (2 * sigma ** 2))
+    k = (k / k.sum()).view(1, 1, 1, 13)
+    B, C, H, W = x.shape
+    x = nn.functional.pad(x.reshape(B * C, 1, H, W), (6, 6, 6, 6), mode="replicate")
+    x = nn.functional.conv2d(nn.functional.conv2d(x, k), k.transpose(2, 3)).reshape(B, C, H, W)
+    return x - x.mean((2, 3), keepdim=True)
+
+
+@torch.no_grad()
+def render_compare(judge, env, images, sweeps=5):
+    """Render-and-compare: the valid simulator state that best explains each image, and how well ->
+    (distances (B,), its renders (B, 84, 84, 3) uint8). Start from the judge's reading moved to the
+    nearest valid state (env.nearest_valid); refine it by coordinate descent on the distance, steps
+    from 2x the regressor's held-out error per component, halved each sweep. Distance: L2 between
+    the image and the render after lowpass_centred. An image is valid when it is at most judge["tau"]."""
+    target = torch.cat([lowpass_centred(images[i:i + 256]) for i in range(0, len(images), 256)])
+
+    def score(states, rows):
+        r = np.stack([env.render(s) for s in states[rows]])
+        d = torch.cat([(target[rows[i:i + 256]] - lowpass_centred(r[i:i + 256])).flatten(1).norm(dim=1)
+                       for i in range(0, len(r), 256)])
+        return d.numpy(), r
+
+    states = env.nearest_valid(judge["model"].predict(images))
+    d, renders = score(states, np.arange(len(states)))
+    step = 2.0 * np.array(list(judge["error"].values()), np.float32)
+    for k in range(sweeps):
+        for j, sign in [(j, sg) for j in range(env.state_dim) for sg in (1, -1)]:
+            cand = states.copy()
+            cand[:, j] += sign * step[j] * 2.0 ** (1 - k)
+            cand = env.nearest_valid(cand)
+            rows = np.flatnonzero(np.abs(cand - states).max(1) > 1e-7)  # the projection may undo a step
+            if len(rows):
+                dc, rc = score(cand, rows)
+                better = rows[dc < d[rows]]
+                states[better], renders[better], d[better] = cand[better], rc[dc < d[rows]], dc[dc < d[rows]]
+    return d, renders
+
+
 def train_state_regressor(data, env, cfg, log=print):
-    """Fit the judge on 90% of the frames. Returns dict(model, error, real_valid_rate): its held-out
-    mean absolute error per state component, and the share of held-out REAL frames whose read-off
-    state is_valid accepts (the ceiling any method's validity rate can reach under this judge)."""
+    """The goal-validity judge of one (env, seed): a state regressor fitted on 90% of the frames, and
+    the render-and-compare threshold tau = the 95th percentile of the distance of held-out real
+    frames (half of the rest; calibrated per env and seed on real frames, so no method can loosen it).
+    Returns dict(model, tau, error: held-out mean abs error per state component, and the acceptance
+    rates of the other held-out real frames, of the empty scene and of hand-made invalid states)."""
     seed = seeds_of(cfg).judge
     seed_everything(seed)
     rng = np.random.default_rng(seed)
@@ -494,20 +584,28 @@ def train_state_regressor(data, env, cfg, log=print):
             opt.zero_grad()
             loss.backward()
             opt.step()
-    model.eval()
-    states = model.predict(data["image"][test])
-    valid = np.array([env.is_valid(s) for s in states])
-    err = np.abs(states - data["state"][test]).mean(0)
-    real_valid = float(valid[np.array([env.is_valid(s) for s in data["state"][test]])].mean())
+    calib, check = test[: len(test) // 2], test[len(test) // 2:]
+    err = np.abs(model.eval().predict(data["image"][calib]) - data["state"][calib]).mean(0)
     names = envs.SCENE[env.name]["state_names"]
-    log(f"[state regressor] {cfg.regressor_epochs} epochs in {time.time() - t0:.0f} s | held-out mean abs error "
-        + " ".join(f"{k} {e:.4f}" for k, e in zip(names, err)) + f" | valid real frames judged valid {real_valid:.3f}")
-    return dict(model=model, error={k: float(e) for k, e in zip(names, err)}, real_valid_rate=real_valid)
+    judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)})
+    judge["tau"] = float(np.quantile(render_compare(judge, env, data["image"][calib])[0], 0.95))
+    judge.update(real_accept=accept_rate(judge, env, data["image"][check]),
+                 empty_accept=accept_rate(judge, env, env.render_empty()[None]))
+    log(f"[validity judge] {cfg.regressor_epochs} epochs in {time.time() - t0:.0f} s | held-out mean abs error "
+        + " ".join(f"{k} {e:.4f}" for k, e in zip(names, err)) + f" | tau {judge['tau']:.2f} | accepts "
+        f"held-out real frames {judge['real_accept']:.3f}, the empty scene {judge['empty_accept']:.0f}")
+    return judge
 
 
-def validity_judge(env, data, cfg, log=print):
-    """The state regressor of (env, seed), trained once and cached beside the data."""
-    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_{cfg.n_collect}_{cfg.regressor_epochs}.pt")
+def accept_rate(judge, env, images):
+    """Share of images the render-and-compare judge accepts as physically valid."""
+    return float((render_compare(judge, env, images)[0] <= judge["tau"]).mean())
+
+
+def validity_judge(env, cfg, log=print):
+    """The judge of (env, seed), trained once on its own exploration frames (seeded apart from the
+    methods' data) and cached beside the data."""
+    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_{cfg.judge_frames}_{cfg.regressor_epochs}.pt")
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code
         save_torch_atomic({**judge, "model": judge["model"].state_dict()}, p)
@@ -518,29 +616,37 @@ def validity_judge(env, data, cfg, log=print):
         model.load_state_dict(judge["model"])
         return {**judge, "model": model.eval()}
 
-    return cached(path, lambda: train_state_regressor(data, env, cfg, log), load, save)
+    def make():
+        data = envs.collect(env, cfg.judge_frames, np.random.default_rng(seeds_of(cfg).judge),
+                            physics.PHYSICS[env.name].act, log=log)
+        return train_state_regressor(data, env, cfg, log)
+
+    return cached(path, make, load, save)
 
 
 def prepare_shared(env_name, cfg, log=print):
     """Fill cfg.cache_dir with what every method of one (env, seed) shares: data and judge."""
     env = envs.make(env_name)
     log(f"[{env_name}/seed{cfg.seed}] collecting {cfg.n_collect} frames, training the validity judge")
-    validity_judge(env, collect_dataset(env, cfg), cfg, log)
+    collect_dataset(env, cfg)
+    validity_judge(env, cfg, log)
     env.close()
 
 
-def save_goal_grid(images, valid, path, n=32, cols=8):
-    """PNG grid of the first n imagined goals (B, 3, 84, 84) in [0, 1], each framed green (valid)
-    or red (invalid) by a 3-pixel border."""
+def save_pairs(left, right, accepted, path, n=24, cols=4):
+    """PNG grid of n image pairs side by side (each (B, 3, 84, 84) in [0, 1] or (B, 84, 84, 3) uint8),
+    every pair framed green (the judge accepted it) or red (rejected)."""
     from PIL import Image  # Pillow comes with matplotlib
-    n = min(n, len(images))
-    tiles = np.ones((-(-n // cols) * cols, 90, 90, 3), np.float32)  # blank tiles pad the last row
+    n = min(n, len(left))
+    tiles = np.ones((-(-n // cols) * cols, 90, 174, 3), np.float32)  # blank tiles pad the last row
     for k in range(n):
-        tiles[k, :, :] = (0.2, 0.7, 0.2) if valid[k] else (0.85, 0.15, 0.15)
-        tiles[k, 3:87, 3:87] = np.asarray(images[k]).transpose(1, 2, 0)  # (3, 84, 84) -> (84, 84, 3)
-    rows = tiles.reshape(-1, cols, 90, 90, 3).transpose(0, 2, 1, 3, 4)  # (R, 90, C, 90, 3)
+        tiles[k] = (0.2, 0.7, 0.2) if accepted[k] else (0.85, 0.15, 0.15)
+        for x0, im in ((3, left[k]), (87, right[k])):
+            im = np.asarray(im)
+            tiles[k, 3:87, x0:x0 + 84] = im / 255.0 if im.dtype == np.uint8 else im.transpose(1, 2, 0)
+    rows = tiles.reshape(-1, cols, 90, 174, 3).transpose(0, 2, 1, 3, 4)  # (R, 90, C, 174, 3)
     buf = io.BytesIO()
-    Image.fromarray((rows.reshape(rows.shape[0] * 90, cols * 90, 3) * 255 + 0.5).astype(np.uint8)).save(buf, "png")
+    Image.fromarray((rows.reshape(rows.shape[0] * 90, cols * 174, 3) * 255 + 0.5).astype(np.uint8)).save(buf, "png")
     write_atomic(path, buf.getvalue())
 
 
@@ -613,7 +719,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     validity = dict(goal_validity_rate=None, regressor_error=None)
     if space.latent:
         validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
-    final = dict(env=env_name, method=method, seed=cfg.seed, **history[-1], **validity,
+    final = dict(env=env_name, method=method, seed=cfg.seed, **(history[-1] if history else {}), **validity,
                  vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
                  eval_goals=eval_goals[0].tolist(), config=dataclasses.asdict(cfg))
     final["wall_s"] = round(time.time() - t_start, 1)
@@ -658,16 +764,27 @@ def epoch_line(tag, row, eta, epochs):
 
 
 def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
-    """Beyond the paper: the share of the method's imagined goals (decoded) the judge finds valid."""
-    judge = validity_judge(env, data, cfg, log=lambda s: log(f"[{tag}] {s}"))
+    """Beyond the paper: the share of the method's imagined goals (decoded) that the render-and-compare
+    judge accepts, beside the judge's acceptance of real frames, of the empty scene and of the method's
+    own reconstructions of real frames (the ceiling of this method under this judge)."""
+    judge = validity_judge(env, cfg, log=lambda s: log(f"[{tag}] {s}"))
+    real = data["image"][np.random.default_rng(seeds_of(cfg).judge).choice(len(data["image"]), 200)]
     with torch.no_grad():
         images = space.model.decode(space.imagined(cfg.validity_goals, data))  # (n, 3, 84, 84)
-    valid = np.array([env.is_valid(s) for s in judge["model"].predict(images)])  # states read off the images
-    log(f"[{tag}] goal validity rate {valid.mean():.3f} of {len(valid)} imagined goals")
-    if out_dir:
-        save_goal_grid(images, valid, os.path.join(out_dir, "imagined_goals.png"))
-    return dict(goal_validity_rate=float(valid.mean()), regressor_error=judge["error"],
-                judge_real_valid_rate=judge["real_valid_rate"])
+        recon = space.model.decode(space.model.encode(real))
+    d, renders = render_compare(judge, env, images)
+    valid = d <= judge["tau"]
+    d_rec = render_compare(judge, env, recon)[0]
+    out = dict(goal_validity_rate=float(valid.mean()), judge_real_accept=judge["real_accept"],
+               judge_empty_accept=judge["empty_accept"], recon_accept=float((d_rec <= judge["tau"]).mean()),
+               judge_tau=judge["tau"], regressor_error=judge["error"])
+    log(f"[{tag}] goal validity rate {valid.mean():.3f} of {len(valid)} imagined goals | judge accepts real "
+        f"frames {out['judge_real_accept']:.3f}, the empty scene {out['judge_empty_accept']:.0f}, this "
+        f"method's reconstructions {out['recon_accept']:.3f}")
+    if out_dir:  # each imagined goal beside the judge's render; each real frame beside its reconstruction
+        save_pairs(images, renders, valid, os.path.join(out_dir, "imagined_goals.png"))
+        save_pairs(real, recon, d_rec <= judge["tau"], os.path.join(out_dir, "reconstructions.png"))
+    return out
 
 
 # --- Looking at a trained policy, and the command line (plumbing) -----------------------------
@@ -682,7 +799,7 @@ def load_run(run_dir):
     env, method, model = envs.make(final["env"]), final["method"], None
     if method != "oracle":
         stub = np.zeros((2, env.state_dim), np.float32)  # mean/std are overwritten by the checkpoint
-        model = vae.build_vae(method, env.name, env.camera_matrix(), stub, cfg.dim_E)
+        model = vae.build_vae(method, env.name, env.camera_matrix(), stub, **vae_options(cfg))
         model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
         model.eval()  # evaluation mode for the encoder
     space = GOAL_SPACES[method](env, model, cfg, np.random.default_rng(0), None)

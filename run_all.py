@@ -3,6 +3,7 @@
     python run_all.py --quick                 # everything at a tiny budget, with the report (minutes)
     python run_all.py                         # the default budget (3 seeds; hours, see README)
     python run_all.py --envs pusher --methods pirig rig --seeds 0 1
+    python run_all.py --ablations --budget medium --envs reacher pusher  # PI-RIG's parts switched off
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
 
@@ -51,14 +52,34 @@ BUDGETS = {
     # every stage once, in minutes: the VAEs are ~half the CPU time, Skew-Fit's retrain (scoring
     # + re-encoding) most of the rest of its run, so 2 VAE epochs and one retrain (after epoch 2)
     "quick": dict(n_collect=1000, vae_epochs=2, epochs=3, steps_per_epoch=250, eval_goals=5,
-                  validity_goals=200, regressor_epochs=4, skew_retrain_every=2, skew_retrain_steps=20,
+                  validity_goals=200, skew_retrain_every=2, skew_retrain_steps=20,
                   skew_pool=200, n_candidates=50, td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
     # an hour-scale comparison (3 envs x 5 methods x 3 seeds in ~1.3 h on 2 workers)
-    "medium": dict(n_collect=5000, vae_epochs=6, epochs=10, regressor_epochs=15),
+    "medium": dict(n_collect=5000, vae_epochs=6, epochs=10),
     # pirig.Config's defaults, with 80 RL epochs (80k env steps: the Oracle has converged on all
     # three envs by then) and 8 VAE epochs, so that 3 seeds fit in about 8 h on 2 workers
     "default": dict(epochs=80, vae_epochs=8),
 }
+
+
+# PI-RIG's ablations (pirig.Config overrides, "method" if not PI-RIG), each switching one part off
+ABLATIONS = {
+    "pz_goals": dict(sampler="none"),              # goals from p(z) alone: no P * R anywhere (Eq. 11 off)
+    "P_only": dict(sampler="P"),                   # candidates weighted by P alone
+    "R_only": dict(sampler="R"),                   # ... by R alone
+    "her_prior": dict(her_env_goals="prior"),      # HER's "env" goals from N(0, I), as RIG's
+    "no_physics_loss": dict(w_constraint=0.0, w_ode=0.0, w_energy=0.0),
+    "no_stop_gradient": dict(stop_gradient=False),  # U(x) trains the decoder too
+    "labels_no_physics": dict(method="rig", rig_labels=True),  # RIG's beta-VAE + L_c on the same labels
+}
+
+
+def variant(name):
+    """(pirig method, Config overrides) of a method or an ablation name (the run folder's name)."""
+    if name in pirig.METHODS:
+        return name, {}
+    overrides = dict(ABLATIONS[name])
+    return overrides.pop("method", "pirig"), overrides
 
 
 def budget_config(name, seed, out, env_name, epochs=None):
@@ -104,7 +125,7 @@ def _worker(job):
     kind, run, budget, out, epochs = job
     import torch
     torch.set_num_threads(1)
-    env_name, method, seed = run
+    env_name, name, seed = run
     cfg = budget_config(budget, seed, out, env_name, epochs)
     if kind == "prepare":
         pirig.prepare_shared(env_name, cfg, log=lambda s: print(s, flush=True))
@@ -117,7 +138,8 @@ def _worker(job):
             logf.write(s + "\n")
             logf.flush()
         t0 = time.time()
-        pirig.train(env_name, method, cfg, d, log=log)
+        method, overrides = variant(name)
+        pirig.train(env_name, method, dataclasses.replace(cfg, **overrides), d, log=log)
     return run, time.time() - t0
 
 
@@ -187,7 +209,7 @@ def load_results(out):
     """{(env, method): [(final dict, progress rows), ...]} for every finished run under out."""
     res = {}
     for env_name in envs.ENVS:
-        for method in pirig.METHODS:
+        for method in (*pirig.METHODS, *ABLATIONS):
             d = os.path.join(out, env_name, method)
             if not os.path.isdir(d):
                 continue
@@ -238,55 +260,102 @@ def plot_curves(res, env_name, path):
     save_png(fig, path)
 
 
-def plot_validity(res, path):
-    """Goal validity rate of the imagined goals, per env and method (beyond the paper)."""
-    methods = [m for m in pirig.LATENT_METHODS if any((e, m) in res for e in envs.ENVS)]
-    env_names = [e for e in envs.ENVS if any((e, m) in res for m in methods)]
-    fig, ax = plt.subplots(figsize=(5.5, 3.2))
-    width = 0.8 / max(len(methods), 1)
-    for k, method in enumerate(methods):
-        means = [mean_ci([f["goal_validity_rate"] for f, _ in res.get((e, method), [])]) for e in env_names]
-        ax.bar(np.arange(len(env_names)) + k * width, [m or 0 for m, _ in means], width,
-               yerr=[c or 0 for _, c in means], label=METHOD_LABEL[method], capsize=2)
-    ax.set_xticks(np.arange(len(env_names)) + width * (len(methods) - 1) / 2, [ENV_LABEL[e] for e in env_names])
-    ax.set_ylabel("valid share of imagined goals")
-    ax.set_ylim(0, 1)
-    if methods:
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_png(fig, path)
+def overlaps(a, b):
+    """Do two (mean, half-width) intervals overlap (a missing half-width counts as 0)?"""
+    return abs(a[0] - b[0]) <= (a[1] or 0.0) + (b[1] or 0.0)
+
+
+def table1(res, env_name):
+    """Table 1 of one env: a row per method, the "not moved" reference, and in words which methods
+    did not move the object."""
+    lines = [f"### {ENV_LABEL[env_name]}", "",
+             "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | moved | "
+             "goal validity | paper VAE | paper Image | paper Object |", "|---" * 12 + "|"]
+    ref, words, notes = {}, [], False
+    for method in pirig.METHODS:
+        finals = [f for f, _ in res.get((env_name, method), [])]
+        if not finals:
+            continue
+        cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in
+                (("vae_distance", 3), ("image_distance", 3), ("object_distance", 3), ("hand_distance", 3),
+                 ("success", 2), ("moved", 2))]
+        val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f["goal_validity_rate"] for f in finals]), 2)
+        old_judge = method != "oracle" and any(f.get("judge_tau") is None for f in finals)
+        paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
+        lines.append(f"| {METHOD_LABEL[method]} | {len(finals)} | " + " | ".join(cols + [val + " †" * old_judge]
+                                                                               + paper) + " |")
+        notes = notes or old_judge
+        # the reference is the same for every method of a seed (same goals and resets)
+        ref.update({f["seed"]: f["not_moved_distance"] for f in finals if "not_moved_distance" in f})
+        obj, moved = mean_ci([f["object_distance"] for f in finals]), [f.get("moved") for f in finals]
+        if ref and (len(finals) > 1 and overlaps(obj, mean_ci(list(ref.values()))) or set(moved) == {0.0}):
+            words.append(METHOD_LABEL[method])
+    if ref:
+        lines.append(f"| *not moved* (object left at its start) | {len(ref)} | | | "
+                     f"{fmt(*mean_ci(list(ref.values())))} | | | 0.00 | | | | |")
+    epochs = sorted({len(rows) for _, rows in sum((res[k] for k in res if k[0] == env_name), [])})
+    steps = sorted({int(f["env_steps"]) for f, _ in sum((res[k] for k in res if k[0] == env_name), [])})
+    lines += ["", f"Epochs per run: {epochs}; env steps per run: {steps}. 'moved': share of evaluation "
+              "episodes whose object ended more than 1 cm from its start."]
+    if notes:
+        lines.append("† Judged by an earlier judge (the read-off state's `is_valid`), which blank images can fool.")
+    if words:
+        lines.append(f"Did not move the object: {', '.join(words)} (object distance within the 'not moved' "
+                     "interval, or no episode moved it by 1 cm).")
+    return lines + [""]
+
+
+def validity_lines(res, env_name):
+    """Goal validity per method beside its ceiling, and each seed's judge."""
+    lines = [f"| {ENV_LABEL[env_name]} method | goal validity | own reconstructions of real frames accepted |",
+             "|---|---|---|"]
+    judges = {}
+    for (e, method), runs in sorted(res.items()):
+        finals = [f for f, _ in runs if f.get("judge_tau") is not None]
+        if e != env_name or not finals:
+            continue
+        lines.append(f"| {METHOD_LABEL.get(method, method)} | {fmt(*mean_ci([f['goal_validity_rate'] for f in finals]), 2)}"
+                     f" | {fmt(*mean_ci([f['recon_accept'] for f in finals]), 2)} |")
+        judges.update({f["seed"]: f for f in finals})
+    lines.append("")
+    for seed, f in sorted(judges.items()):
+        lines.append(f"- judge of seed {seed}: accepts {f['judge_real_accept']:.2f} of held-out real frames and "
+                     f"{f['judge_empty_accept']:.0f} of the empty scene (tau {f['judge_tau']:.2f}); regressor "
+                     "error " + ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()))
+    return lines + [""]
+
+
+def ablation_lines(res, env_name):
+    """One row per PI-RIG ablation: its means and its difference from full PI-RIG paired by seed."""
+    full = {f["seed"]: f for f, _ in res.get((env_name, "pirig"), [])}
+    keys = ("object_distance", "hand_distance", "moved", "goal_validity_rate")
+    lines = [f"### {ENV_LABEL[env_name]}", "", "| variant | seeds | " + " | ".join(
+        f"{k.replace('_', ' ')} | minus PI-RIG" for k in keys) + " |", "|---" * (2 + 2 * len(keys)) + "|"]
+    for name in ("pirig", *ABLATIONS):
+        finals = [f for f, _ in res.get((env_name, name), [])]
+        if not finals:
+            continue
+        cols = []
+        for k in keys:
+            diff = [f[k] - full[f["seed"]][k] for f in finals if f["seed"] in full]
+            cols += [fmt(*mean_ci([f[k] for f in finals])), fmt(*mean_ci(diff)) if name != "pirig" else ""]
+        lines.append(f"| {name} | {len(finals)} | " + " | ".join(cols) + " |")
+    return lines + [""]
 
 
 def report(out):
-    """Write OUT/report.md with Table 1 and the figures from whatever runs OUT holds."""
+    """Write OUT/report.md with Table 1, the figures and the ablations from whatever runs OUT holds."""
     res = load_results(out)
     if not res:
         raise SystemExit(f"run_all.py: no finished runs under {out!r}")
     lines = ["# PI-RIG reproduction report", "",
              f"Generated by `run_all.py` from the runs under `{out}`. Mean ± 95% CI over seeds "
              "(t-interval; no interval for one seed). 'paper' = the paper's Table 1, which has no hand "
-             "distance, success or validity columns.", "",
+             "distance, success, moved or validity columns.", "",
              "## Table 1: distances at the last step of the evaluation episodes", ""]
     env_names = [e for e in envs.ENVS if any(k[0] == e for k in res)]
     for env_name in env_names:
-        lines += [f"### {ENV_LABEL[env_name]}", "",
-                  "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | "
-                  "goal validity | paper VAE | paper Image | paper Object |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
-        for method in pirig.METHODS:
-            runs = res.get((env_name, method))
-            if not runs:
-                continue
-            finals = [f for f, _ in runs]
-            cols = [fmt(*mean_ci([f[k] for f in finals]), digits=d) for k, d in
-                    (("vae_distance", 3), ("image_distance", 3), ("object_distance", 3), ("hand_distance", 3),
-                     ("success", 2))]
-            val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f["goal_validity_rate"] for f in finals]), 2)
-            paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
-            lines.append(f"| {METHOD_LABEL[method]} | {len(finals)} | " + " | ".join(cols + [val] + paper) + " |")
-        epochs = sorted({len(rows) for _, rows in sum((res[k] for k in res if k[0] == env_name), [])})
-        steps = sorted({int(f["env_steps"]) for f, _ in sum((res[k] for k in res if k[0] == env_name), [])})
-        lines += ["", f"Epochs per run: {epochs}; env steps per run: {steps}.", ""]
+        lines += table1(res, env_name) if any(k[0] == env_name and k[1] in pirig.METHODS for k in res) else []
         oracle_goals = {f.get("config", {}).get("oracle_goal", "state") for f, _ in res.get((env_name, "oracle"), [])}
         if "object" in oracle_goals and env_name != "reacher":
             lines += ["The Oracle is given the object part of the goal only (`oracle_goal = \"object\"`): "
@@ -295,29 +364,24 @@ def report(out):
         plot_curves(res, env_name, os.path.join(out, curve))
         lines += [f"![learning curves {env_name}]({curve})", ""]
     lines += ["## Goal validity of imagined goals (beyond the paper)", "",
-              "Share of 'imagined goals' (decoded goal images) whose state, read by an independent "
-              "state regressor trained on real frames, the environment's exact `is_valid` accepts.", ""]
-    plot_validity(res, os.path.join(out, "goal_validity.png"))
-    lines += ["![goal validity](goal_validity.png)", ""]
+              "Share of the imagined goals (decoded goal images) that a valid simulator state explains: the "
+              "judge reads a state off the image, moves it to the nearest valid state, refines it by "
+              "render-and-compare and accepts the image if image and render agree within tau (calibrated on "
+              "real frames of each env and seed). The reconstruction column is each method's ceiling.", ""]
     for env_name in env_names:
-        # each (env, seed) trains its own judge, which all methods of that seed share
-        judges = {}
-        for (e, _), runs in res.items():
-            for f, _ in runs:
-                if e == env_name and f.get("regressor_error"):
-                    judges.setdefault(f["seed"], f)
-        for seed, f in sorted(judges.items()):
-            lines.append(f"- {ENV_LABEL[env_name]} judge, seed {seed}: held-out mean abs. error " +
-                         ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()) +
-                         f"; valid REAL frames it judges valid: {f['judge_real_valid_rate']:.2f} "
-                         "(the ceiling of any method's rate under this judge)")
-    lines += ["", "Imagined-goal grids (seed of the first finished run; green = valid, red = invalid):", ""]
+        lines += validity_lines(res, env_name)
+    lines += ["Imagined-goal grids (first finished seed; each goal beside the judge's render; green = accepted):", ""]
     for (env_name, method), runs in sorted(res.items()):
-        if method == "oracle":
-            continue
-        seed = runs[0][0]["seed"]
-        lines.append(f"- {ENV_LABEL[env_name]} / {METHOD_LABEL[method]}: "
-                     f"[{env_name}/{method}/seed{seed}/imagined_goals.png]({env_name}/{method}/seed{seed}/imagined_goals.png)")
+        if method != "oracle":
+            seed = runs[0][0]["seed"]
+            lines.append(f"- {ENV_LABEL[env_name]} / {METHOD_LABEL.get(method, method)}: [{env_name}/{method}/seed{seed}/"
+                         f"imagined_goals.png]({env_name}/{method}/seed{seed}/imagined_goals.png)")
+    ablated = [e for e in env_names if any((e, a) in res for a in ABLATIONS)]
+    if ablated:
+        lines += ["", "## Ablations of PI-RIG", "", "Differences from full PI-RIG are paired by seed (same seed: "
+                  "same data, evaluation goals and resets), with a 95% t-interval.", ""]
+        for env_name in ablated:
+            lines += ablation_lines(res, env_name)
     lines += ["", "## Wall time per run (s)", "", "| env | method | mean wall s |", "|---|---|---|"]
     for (env_name, method), runs in sorted(res.items()):
         lines.append(f"| {env_name} | {method} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |")
@@ -344,6 +408,7 @@ def parse_args(argv):
     p.add_argument("--envs", nargs="+", default=list(envs.ENVS), choices=envs.ENVS, help="subset of the envs")
     p.add_argument("--methods", nargs="+", default=list(pirig.METHODS), choices=pirig.METHODS,
                    help="subset of the methods")
+    p.add_argument("--ablations", action="store_true", help="PI-RIG and its ablations instead of --methods")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default: 0 1 2; --quick: 0)")
     p.add_argument("--epochs", type=int, default=None, help="override the budget's RL epochs")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs, one torch thread each")
@@ -359,6 +424,7 @@ def parse_args(argv):
         args.shard = parse_shard(args.shard) if args.shard else (0, 1)
     except ValueError as e:
         p.exit(2, f"run_all.py: {e}\n")
+    args.methods = ["pirig", *ABLATIONS] if args.ablations else args.methods
     args.budget = args.budget or ("quick" if args.quick else "default")
     args.seeds = args.seeds if args.seeds is not None else ([0, 1, 2] if args.budget == "default" else [0])
     args.out = args.out or ("results" if args.budget == "default" else f"results_{args.budget}")

@@ -214,6 +214,27 @@ def test_is_valid_rejects_hand_made_invalid_states(all_envs):
     assert all(x.shape == (6,) and np.all(x >= 0) for x in v.values())
 
 
+@pytest.mark.parametrize("name", envs.ENVS)
+def test_nearest_valid_projects_onto_valid_states_and_keeps_valid_ones(all_envs, name):
+    env = all_envs[name]
+    rng = np.random.default_rng(3)
+    valid = np.stack([env.sample_state(rng) for _ in range(200)])
+    assert np.abs(env.nearest_valid(valid) - valid).max() < 1e-5
+    noisy = valid + rng.normal(0, 0.05, valid.shape).astype(np.float32)
+    assert not env.is_valid(noisy).all()
+    assert env.is_valid(env.nearest_valid(noisy)).mean() >= 0.99
+
+
+@pytest.mark.parametrize("name", envs.ENVS)
+def test_render_empty_hides_every_moving_part_and_nothing_else(all_envs, name):
+    env = all_envs[name]
+    empty, frame = env.render_empty(), env.render(env.nominal_state())
+    for colour in PARTS[name]:
+        assert _mask(empty, colour).sum() == 0 and _mask(frame, colour).sum() > 0
+    assert np.mean(np.all(empty == frame, -1)) > 0.8  # the table, walls and floor are unchanged
+    assert np.array_equal(env.render(env.nominal_state()), frame)  # the scene is restored
+
+
 def test_pickplace_enclosure_keeps_a_thrown_cube_on_the_table_and_is_not_drawn():
     env = envs.make("pickplace")
     s = env.scene
@@ -392,6 +413,10 @@ def test_model_layout_and_keypoints_match_env(name):
         np.testing.assert_allclose(kp[:, k].numpy(), kp_env[key], atol=1e-6)
     y = m.to_ode(torch.tensor(states))
     assert torch.equal(y[:, :m.state_dim], torch.tensor(states))
+    # z_I holds z_index; to_ode of the z_I part alone completes it (the reacher's tip by FK)
+    assert m.z_index == ([0, 1] if name == "reacher" else list(range(m.state_dim)))
+    y_I = m.to_ode(torch.tensor(states[:, m.z_index], dtype=torch.float64))
+    np.testing.assert_allclose(y_I[:, :m.state_dim].numpy(), states, atol=1e-6)
     env.close()
 
 
@@ -730,11 +755,35 @@ def test_unsupervised_elbo_stops_gradient_to_decoder_but_reaches_encoder(pusher_
     assert model.encoder.conv[0].weight.grad.abs().max() > 0
     assert model.f_I.mu.weight.grad.abs().max() > 0
     assert model.f_E_head.mu.weight.grad.abs().max() > 0
+    # the ablation without the stop-gradient: U trains the decoder too
+    model.zero_grad()
+    model.stop_gradient = False
+    (-vae.unsupervised_elbo(model, x, x1, torch.as_tensor(data["action"][:8]))[0].mean()).backward()
+    assert model.decoder.renderer.out.weight.grad.abs().max() > 0
+    model.stop_gradient = True
     # the supervised ELBO, by contrast, does train the decoder
     model.zero_grad()
     L, _ = vae.supervised_elbo(model, x, model.normalise(data["state"][:8]), x1, torch.as_tensor(data["action"][:8]))
     (-L.mean()).backward()
     assert model.decoder.renderer.out.weight.grad.abs().max() > 0
+
+
+def test_rig_labels_add_lambda_times_label_regression_on_labelled_frames(pusher_data):
+    data, cam = pusher_data
+    plain = vae.build_vae("rig", "pusher", cam, data["state"])
+    labelled = vae.build_vae("rig", "pusher", cam, data["state"], rig_labels=True)
+    labelled.load_state_dict(plain.state_dict(), strict=False)  # the same weights, plus the normaliser
+    batch = vae.make_batch(data, np.arange(16))
+    assert batch["labelled"].any() and not batch["labelled"].all()
+    losses = []
+    for model in (plain, labelled):
+        torch.manual_seed(0)  # the same reparameterisation draw
+        losses.append(model.loss(batch)[0])
+    lab = batch["labelled"].bool()
+    mu = plain.encode(batch["image"])[lab, :4]
+    z_star = (batch["state"][lab] - labelled.label_state.state_mean) / labelled.label_state.state_std
+    expected = 1e4 * ((mu - z_star) ** 2).sum(-1).mean()
+    assert (losses[1] - losses[0]).item() == pytest.approx(expected.item(), rel=1e-3)
 
 
 def test_physics_loss_energy_term_reaches_f_I_theta(pusher_data):
@@ -1095,7 +1144,7 @@ def test_td3_her_learns_point_reaching_fast():
 # ==============================================================================================
 
 TINY = dict(n_collect=240, vae_epochs=1, vae_batch=32, epochs=2, steps_per_epoch=100, eval_goals=2,
-            validity_goals=24, regressor_epochs=1, n_candidates=16, skew_retrain_every=1,
+            validity_goals=24, judge_frames=240, regressor_epochs=1, n_candidates=16, skew_retrain_every=1,
             skew_retrain_steps=2, skew_pool=48, skew_K=2)
 
 
@@ -1195,6 +1244,102 @@ def test_physics_filter_raises_valid_share_of_prior_samples():
     assert filtered > raw + 0.15, (raw, filtered)
 
 
+def test_pirig_her_env_goals_come_from_its_own_sampler_pool():
+    env = envs.make("pusher")
+    data = envs.collect(env, 200, np.random.default_rng(0), physics.PHYSICS[env.name].act, log=None)
+    model = vae.build_vae("pirig", "pusher", env.camera_matrix(), data["state"])
+    cfg = pirig.Config(n_candidates=8)
+    space = pirig.PIRIGGoals(env, model, cfg, np.random.default_rng(0), torch.Generator().manual_seed(0))
+    space.begin_epoch(np.arange(4), np.zeros(4, bool))
+    first = space.goals
+    space.begin_epoch(np.arange(4, 7), np.zeros(3, bool))
+    np.testing.assert_array_equal(space.pool, np.concatenate([space.goals, first]))  # this epoch's first
+    assert space.pool.shape == (7, model.latent_dim)
+    drawn = space.env_goals(50, np.random.default_rng(1))
+    assert all(any(np.array_equal(g, p) for p in space.pool) for g in drawn)  # every HER goal is a pool goal
+    prior = pirig.PIRIGGoals(env, model, dataclasses.replace(cfg, her_env_goals="prior"), np.random.default_rng(0), None)
+    prior.begin_epoch(np.arange(4), np.zeros(4, bool))
+    assert prior.pool is None and prior.env_goals(50, np.random.default_rng(1)).std() > 0.5  # N(0, I)
+    for bad in (dict(sampler="PQ"), dict(her_env_goals="replay")):
+        with pytest.raises(ValueError, match="must be one of"):
+            pirig.PIRIGGoals(env, model, dataclasses.replace(cfg, **bad), np.random.default_rng(0), None)
+    env.close()
+
+
+def test_sampler_ablations_weight_candidates_by_P_R_or_nothing():
+    P, R = np.array([[0.9, 0.1, 0.5]]), np.array([[0.2, 1.0, 0.4]])
+    expected = {"PR": P * R, "P": P, "R": R, "none": np.ones_like(P)}
+    for name, w in pirig.SAMPLER_WEIGHTS.items():
+        np.testing.assert_allclose(w(P, R), expected[name])
+
+
+class ZeroAgent:
+    def act(self, o, g):
+        return np.zeros(2, np.float32)
+
+
+def test_not_moved_reference_is_what_an_agent_that_never_acts_scores(all_envs):
+    env = all_envs["pusher"]
+    cfg = pirig.Config(eval_goals=4)
+    space = pirig.OracleGoals(env, None, cfg, np.random.default_rng(0), None)
+    m = pirig.evaluate(env, space, ZeroAgent(), pirig.evaluation_goals(env, cfg), pirig.seeds_of(cfg))
+    assert m["moved"] == 0.0
+    assert m["object_distance"] == pytest.approx(m["not_moved_distance"], abs=2e-3)
+    assert m["not_moved_distance"] > 0.05  # the goals are away from the start
+
+
+class NoisyReader:
+    """Stands in for the judge's state regressor: the true state of a frame it saw rendered, plus
+    noise of a trained regressor's size, so that render-and-compare is tested on its own."""
+
+    def __init__(self, env, states, noise, rng):
+        self.table = {env.render(s).tobytes(): s for s in states}
+        self.table[env.render_empty().tobytes()] = env.nominal_state()
+        self.noise, self.rng = np.asarray(noise), rng
+
+    def predict(self, images):
+        s = np.stack([self.table[np.asarray(im).tobytes()] for im in images])
+        return s + self.rng.normal(0, 1, s.shape) * self.noise
+
+
+def hand_made_invalid_states(env, rng, k):
+    """Puck inside the hand; joints 0.4-0.7 rad past a limit; a cube floating with the gripper away."""
+    out = []
+    for _ in range(k):
+        s = env.sample_state(rng).copy()
+        if env.name == "pusher":
+            s[2:4] = s[:2] + rng.uniform(-0.01, 0.01, 2)
+        elif env.name == "reacher":
+            j = rng.integers(2)
+            lo, hi = env.scene["joint_range"][j]
+            s[j] = hi + rng.uniform(0.4, 0.7) if rng.random() < 0.5 else lo - rng.uniform(0.4, 0.7)
+            s = env._state_from_q(s[:2])[0]
+        else:
+            s[4:7] = (rng.uniform(-0.1, 0.1), rng.uniform(0.55, 0.65), rng.uniform(0.08, 0.18))
+            s[:3] = (s[4] + rng.choice([-0.1, 0.1]), s[5], 0.2)
+        assert not env.is_valid(s)
+        out.append(s)
+    return np.stack(out)
+
+
+READ_NOISE = {"reacher": (0.05, 0.05, 0.005, 0.005), "pusher": (0.01,) * 4, "pickplace": (0.01,) * 3 + (0.005,) + (0.01,) * 3}
+
+
+@pytest.mark.parametrize("name", envs.ENVS)
+def test_render_and_compare_accepts_real_frames_and_rejects_empty_and_invalid_ones(all_envs, name):
+    env, rng = all_envs[name], np.random.default_rng(0)
+    valid, invalid = np.stack([env.sample_state(rng) for _ in range(100)]), hand_made_invalid_states(env, rng, 20)
+    judge = dict(model=NoisyReader(env, np.concatenate([valid, invalid]), READ_NOISE[name], rng),
+                 error=dict(zip(env.scene["state_names"], READ_NOISE[name])))
+    frames = lambda states: np.stack([env.render(s) for s in states])  # noqa: E731
+    judge["tau"] = float(np.quantile(pirig.render_compare(judge, env, frames(valid[:60]))[0], 0.95))
+    assert pirig.accept_rate(judge, env, frames(valid[60:])) >= 0.9  # held-out real frames
+    assert pirig.accept_rate(judge, env, env.render_empty()[None]) == 0.0  # nothing moving in the image
+    assert pirig.accept_rate(judge, env, frames(invalid)) <= 0.1
+    x = vae.as_image_tensor(frames(valid[60:64]))  # a uniform tint changes nothing after the filter
+    assert (pirig.lowpass_centred(x) - pirig.lowpass_centred(x + 0.1)).abs().max() < 1e-5
+
+
 def test_skew_weights_favour_rare_frames():
     torch.manual_seed(0)
     env = envs.make("pusher")
@@ -1254,7 +1399,7 @@ def test_run_all_writes_report_and_skips_finished_runs(tmp_path, tiny_budget, ca
     out = str(tmp_path / "res")
     argv = ["--quick", "--envs", "pusher", "--methods", "oracle", "rig", "--workers", "1", "--out", out]
     run_all.main(argv)
-    for f in ("report.md", "curves_pusher.png", "goal_validity.png"):
+    for f in ("report.md", "curves_pusher.png"):
         assert os.path.exists(os.path.join(out, f)), f
     report = open(os.path.join(out, "report.md")).read()
     assert "| RIG | 1 |" in report and "| Oracle | 1 |" in report
@@ -1314,18 +1459,26 @@ def test_report_only_on_another_folder(tmp_path):
     assert "Sum over the 1 runs: 5 s" in report  # the wall time of final.json
 
 
-def test_report_lists_the_judge_of_every_seed(tmp_path):
-    # two hand-made RIG runs whose seeds trained different judges: each judge's ceiling is reported
-    rows = [dict(epoch=1, env_steps=100, object_distance=0.1, hand_distance=0.1, vae_distance=1.0,
-                 image_distance=1.0, success=0.0, steps_per_s=1.0, wall_s=1.0)]
-    for seed, ceiling in ((0, 0.31), (1, 0.77)):
-        d = tmp_path / "pusher" / "rig" / f"seed{seed}"
+def test_report_lists_judges_not_moved_reference_and_paired_ablations(tmp_path):
+    # hand-made finished runs: RIG never moves the puck, PI-RIG does, one ablation is 0.02 m worse per seed
+    def run(name, method, seed, obj, moved, real_accept=0.95):
+        rows = [dict(epoch=1, env_steps=100, object_distance=obj, hand_distance=0.1, vae_distance=1.0,
+                     image_distance=1.0, success=0.0, moved=moved, not_moved_distance=0.10 + 0.01 * seed,
+                     steps_per_s=1.0, wall_s=1.0)]
+        d = tmp_path / "pusher" / name / f"seed{seed}"
         d.mkdir(parents=True)
         pirig.write_csv_atomic(str(d / "progress.csv"), rows)
-        (d / "final.json").write_text(json.dumps(dict(rows[-1], env="pusher", method="rig", seed=seed,
-                                                      goal_validity_rate=0.1, regressor_error=dict(puck_x=0.003),
-                                                      judge_real_valid_rate=ceiling, eval_goals=[])))
+        (d / "final.json").write_text(json.dumps(dict(
+            rows[-1], env="pusher", method=method, seed=seed, goal_validity_rate=0.5, recon_accept=0.8,
+            judge_real_accept=real_accept, judge_empty_accept=0.0, judge_tau=2.0, regressor_error=dict(puck_x=0.003))))
+    for seed in (0, 1, 2):
+        run("rig", "rig", seed, 0.10 + 0.01 * seed, 0.0, real_accept=0.9 + 0.01 * seed)
+        run("pirig", "pirig", seed, 0.03 + 0.001 * seed, 1.0)
+        run("pz_goals", "pirig", seed, 0.05 + 0.001 * seed, 1.0)
     run_all.main(["--report-only", "--out", str(tmp_path)])
     report = (tmp_path / "report.md").read_text()
-    assert "Pusher judge, seed 0:" in report and "judges valid: 0.31" in report
-    assert "Pusher judge, seed 1:" in report and "judges valid: 0.77" in report
+    assert "judge of seed 0: accepts 0.90" in report and "judge of seed 2: accepts 0.92" in report
+    assert "| *not moved* (object left at its start) | 3 | | | 0.110 ± 0.025 |" in report
+    assert "Did not move the object: RIG " in report
+    row = next(line for line in report.splitlines() if line.startswith("| pz_goals | 3 |"))
+    assert "| 0.051 ± 0.002 | 0.020 ± 0.000 |" in row  # mean, then the paired difference (exactly 0.02)

@@ -29,12 +29,8 @@ References (ideas and numbers only, no code copied): Kingma & Welling 2014, VAE 
 """
 from __future__ import annotations
 
-import argparse
 import math
-import os
-import sys
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -43,7 +39,6 @@ import torch.nn.functional as F_nn
 from torch.func import functional_call
 
 import physics as physics_module
-from agent import arg
 
 IMAGE_SIZE = 84
 LOG_2PI = math.log(2.0 * math.pi)
@@ -218,12 +213,20 @@ class ImageVAE(nn.Module):
 class BetaVAE(ImageVAE):
     """beta-VAE, Eqs. (3)-(4): q(z|x) = N(mu(x), sigma(x)^2), p(z) = N(0, I), Gaussian p(x|z)."""
 
-    def __init__(self, latent_dim: int = 4, beta: float = BETA, sigma_x: float = SIGMA_X):
+    def __init__(self, latent_dim: int = 4, beta: float = BETA, sigma_x: float = SIGMA_X, labels=None,
+                 lam: float = 1e4):
         super().__init__()
         self.latent_dim, self.beta, self.sigma_x = latent_dim, beta, sigma_x
         self.encoder = ConvEncoder(3)
         self.head = GaussianHead(self.encoder.feature_dim, latent_dim)
         self.decoder = ConvDecoder(latent_dim)
+        # The "labels without physics" ablation: the first |z_I| dims regressed onto the labelled
+        # frames' normalised states (L_c of Eq. 10, weight lam as the p3-VAE's), half of each batch labelled
+        self.labels = labels is not None
+        if self.labels:
+            mean, std, self.z_index = labels
+            self.label_state = AffineState(mean, std)
+            self.lam, self.labelled_share = lam, 0.5
 
     def encode_dist(self, x):
         return self.head(self.encoder(as_image_tensor(x)))
@@ -235,7 +238,13 @@ class BetaVAE(ImageVAE):
         log_lik = reconstruction_log_lik(x, self.decode_mean(z), self.sigma_x)
         kl = gaussian_kl(mu, logvar)
         loss = beta_vae_loss(log_lik, kl, self.beta)
-        return loss, {"loss": loss.item(), "log_lik": log_lik.mean().item(), "kl": kl.mean().item()}
+        info = {"log_lik": log_lik.mean().item(), "kl": kl.mean().item()}
+        lab = torch.as_tensor(batch["labelled"]).bool() if self.labels else torch.zeros(1, dtype=torch.bool)
+        if lab.any():
+            z_star = self.label_state.normalise(torch.as_tensor(batch["state"], dtype=torch.float32)[lab][:, self.z_index])
+            L_c = label_regression_loss(mu[lab, :len(self.z_index)], z_star).mean()
+            loss, info["L_c"] = loss + self.lam * L_c, L_c.item()
+        return loss, {"loss": loss.item(), **info}
 
 
 def conditional_elbo_loss(log_lik_x, kl_z, log_lik_x0, kl_c, beta: float = BETA):
@@ -438,21 +447,22 @@ class P3Decoder(nn.Module):
 
 
 class P3VAE(ImageVAE):
-    """Enhanced p3-VAE, Eqs. (5)-(10) and Algorithm 1: z = [z_I, z_E], z_I (dim_I = physics.state_dim)
+    """Enhanced p3-VAE, Eqs. (5)-(10) and Algorithm 1: z = [z_I, z_E], z_I (dim_I = len(physics.z_index))
     the frame's physical state in normalised units, z_E (dim_E) the appearance rest. Weights alpha, lam,
     w_*: see p3vae_objective; train_vae draws labelled_share of each batch from the labelled frames."""
 
     def __init__(self, env_name, camera_matrix, state_mean, state_std, dim_E: int = 4,
                  sigma_px: float = 1.5, sigma_x: float = SIGMA_X, alpha: float = 0.5, lam: float = 1e4,
                  w_constraint: float = 10.0, w_ode: float = 10.0, w_energy: float = 10.0, w_next: float = 1.0,
-                 labelled_share: float = 0.5):
+                 labelled_share: float = 0.5, stop_gradient: bool = True):
         super().__init__()
         physics = physics_module.PHYSICS[env_name]
         object.__setattr__(self, "physics", physics)  # shared task model, not a trainable submodule
-        self.env_name, self.dim_I, self.dim_E = env_name, physics.state_dim, dim_E
+        self.env_name, self.dim_I, self.dim_E = env_name, len(physics.z_index), dim_E
         self.latent_dim = self.dim_I + dim_E
         self.sigma_x, self.alpha, self.lam, self.labelled_share = sigma_x, alpha, lam, labelled_share
         self.w_constraint, self.w_ode, self.w_energy, self.w_next = w_constraint, w_ode, w_energy, w_next
+        self.stop_gradient = stop_gradient  # False: the ablation in which U also trains the decoder
         self.encoder = ConvEncoder(3)
         # f_I reads only E's soft-argmax key points (with the global features it memorises the labelled
         # frames), by an MLP: joint angles are non-linear (atan2) in them. f_E reads all of E(x) and mu_I.
@@ -532,7 +542,8 @@ def unsupervised_elbo(model, x, x_next, action, h=None):
     def decode_sg(*args):
         return functional_call(model.decoder, params, args)
 
-    log_lik, log_lik_next = _decode_terms(decode_sg, model, x, z_I, z_E, x_next, action)
+    decode = decode_sg if model.stop_gradient else model.decoder
+    log_lik, log_lik_next = _decode_terms(decode, model, x, z_I, z_E, x_next, action)
     kl_I, kl_E = gaussian_kl(mu_I, logvar_I), gaussian_kl(mu_E, logvar_E)
     elbo = log_lik - kl_I - kl_E + model.w_next * log_lik_next
     return elbo, {"U_log_lik": log_lik, "U_kl_I": kl_I, "U_kl_E": kl_E, "U_log_lik_next": log_lik_next}
@@ -583,7 +594,7 @@ def p3vae_objective(model, batch):
     mu_I, logvar_I = model.encode_I(h)
     terms, loss = {}, torch.zeros(())  # terms: the (B,) tensors whose batch means info reports
     if lab.any():
-        z_star = model.normalise(state[lab])  # (B_s, dim_I) labels z_I*
+        z_star = model.normalise(state[lab][:, model.physics.z_index])  # (B_s, dim_I) labels z_I*
         L, L_info = supervised_elbo(model, x[lab], z_star, x1[lab], a[lab], h=h[lab])
         L_c = label_regression_loss(mu_I[lab], z_star)
         loss = loss - model.alpha * L.mean() + model.lam * L_c.mean()
@@ -602,17 +613,23 @@ def p3vae_objective(model, batch):
     return loss, info
 
 
-def build_vae(method, env_name, camera_matrix, states, dim_E=2):
+def build_vae(method, env_name, camera_matrix, states, dim_E=2, physics_weights=(10.0, 10.0, 10.0),
+              stop_gradient=True, rig_labels=False):
     """The image model of one method of pirig.METHODS, each with the p3-VAE's latent size |z_I| + dim_E
-    (6 / 6 / 9 for reacher / pusher / pickplace at dim_E = 2); states (N, S): the p3-VAE's normaliser."""
-    latent_dim = physics_module.PHYSICS[env_name].state_dim + dim_E
+    (4 / 6 / 9 for reacher / pusher / pickplace at dim_E = 2); states (N, S): the normaliser of the
+    labels. The ablations (pirig.Config): the p3-VAE's (w_constraint, w_ode, w_energy) and
+    stop-gradient; rig_labels: RIG's beta-VAE with L_c on the labelled frames (labels without physics)."""
+    ph = physics_module.PHYSICS[env_name]
+    latent_dim = len(ph.z_index) + dim_E
+    mean, std = state_normaliser(states[:, ph.z_index])
     if method == "pirig":
-        mean, std = state_normaliser(states)
-        return P3VAE(env_name, camera_matrix, mean, std, dim_E=dim_E)
+        w_c, w_o, w_e = physics_weights
+        return P3VAE(env_name, camera_matrix, mean, std, dim_E=dim_E, w_constraint=w_c, w_ode=w_o,
+                     w_energy=w_e, stop_gradient=stop_gradient)
     if method == "ccrig":
         # Half of the latent describes the episode's context x_0 (Nair et al. 2020 use 4 + 4 = 8 of 16)
         return ConditionalVAE(z_dim=latent_dim, context_dim=max(2, latent_dim // 2))
-    return BetaVAE(latent_dim=latent_dim)
+    return BetaVAE(latent_dim=latent_dim, labels=(mean, std, ph.z_index) if rig_labels else None)
 
 
 # --- Training (plumbing) ----------------------------------------------------------------------
@@ -691,100 +708,3 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
             break
     model.eval()
     return history
-
-
-# --- Demo (plumbing): python vae.py --demo ENV ------------------------------------------------
-@dataclass
-class DemoConfig:
-    """Options of `python vae.py --demo ENV`. The models are the pipeline's (build_vae, dim_E = 2)."""
-    out: str = arg("", "folder for the PNGs (default: vae_demo_<env> in the current directory)")
-    frames: int = arg(4000, "training frames from envs.collect")
-    test_frames: int = arg(500, "held-out frames (later episodes of the same random exploration)")
-    labelled_fraction: float = arg(0.1, "share of training frames that keep their state label")
-    seconds_beta: float = arg(60.0, "wall-clock training budget of the beta-VAE (RIG); 0: untrained")
-    seconds_cvae: float = arg(60.0, "wall-clock training budget of the CC-VAE (CC-RIG); 0: untrained")
-    seconds_p3: float = arg(150.0, "wall-clock training budget of the p3-VAE (PI-RIG); 0: untrained")
-    batch_size: int = arg(32, "training batch size")
-    epochs: int = arg(1000, "upper bound on the epochs of each model; the budgets stop training first")
-    prior_samples: int = arg(1000, "p3-VAE prior draws for the valid share")
-    sir_candidates: int = arg(100, "prior candidates N per draw of the physics filter (SIR)")
-    seed: int = arg(0, "seed of data collection, labels and training")
-
-
-def save_grid(path, rows, labels):
-    """Tile rows of n frames ((n, 3, 84, 84) float tensors or (n, 84, 84, 3) uint8) into one PNG."""
-    import matplotlib.pyplot as plt
-
-    rows = [(r.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy() if torch.is_tensor(r) else r
-            for r in rows]
-    plt.imsave(path, np.concatenate([np.concatenate(list(r), 1) for r in rows], 0))
-    print(f"{path}, rows from the top: " + "; ".join(labels))
-
-
-@torch.no_grad()
-def run_demo(env_name: str, cfg: DemoConfig):
-    """Train the pipeline's three image models on one env's exploration frames; print the p3-VAE's z_I
-    readout on held-out frames and the valid share of its prior samples without and with the physics
-    filter; write reconstructions.png and prior_samples.png (rows of 8 frames)."""
-    import envs
-    from pirig import sir_draw  # lazy: pirig imports this module
-
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    torch.set_num_threads(1)
-    out = cfg.out or f"vae_demo_{env_name}"
-    os.makedirs(out, exist_ok=True)
-    env, expert = envs.make(env_name), physics_module.PHYSICS[env_name].act
-    data = prepare_data(envs.collect(env, cfg.frames, rng, expert), cfg.labelled_fraction, cfg.seed)
-    test = prepare_data(envs.collect(env, cfg.test_frames, rng, expert))
-    models = []
-    for method, budget in (("rig", cfg.seconds_beta), ("ccrig", cfg.seconds_cvae), ("pirig", cfg.seconds_p3)):
-        models.append(build_vae(method, env_name, env.camera_matrix(), data["state"]))
-        if budget > 0:
-            with torch.enable_grad():
-                train_vae(models[-1], data, cfg.epochs, cfg.batch_size, seed=cfg.seed, max_seconds=budget)
-    beta, cvae, p3 = models
-    # (a) z_I readout on held-out frames: f_I^theta(mu_I(x)) against the simulator state
-    mae = np.abs(p3.physical_state(p3.encode(test["image"])).numpy() - test["state"]).mean(0)  # (S,)
-    mae = ", ".join(f"{n} {e:.4f}" for n, e in zip(p3.physics.state_names, mae))
-    print(f"(a) p3-VAE z_I readout f_I^theta(mu_I(x)) on {cfg.test_frames} held-out frames, mean absolute "
-          f"error (m; rad for joints): {mae}")
-    # (b) valid share of prior samples without and with the physics filter: N candidates, ONE kept ~ P
-    z_raw, n, N = p3.sample_prior(cfg.prior_samples), cfg.prior_samples, cfg.sir_candidates
-    z = p3.sample_prior(n * N).view(n, N, -1)
-    w = p3.physics.validity(p3.physical_state(z.flatten(0, 1))).view(n, N)
-    z_sir = z[torch.arange(n), [sir_draw(w_b, rng) for w_b in w.numpy()]]  # Sec. 4.4 step 4, R left out
-    valid = [np.mean(env.is_valid(p3.physical_state(z).numpy())) for z in (z_raw, z_sir)]
-    print(f"(b) valid share of p3-VAE prior samples (env.is_valid of f_I^theta(z_I)): {valid[0]:.3f} "
-          f"without filter, {valid[1]:.3f} with the physics filter (SIR over N = {cfg.sir_candidates})")
-    # PNGs: reconstructions with the p3-VAE's next-frame prediction; prior samples
-    k = 8
-    idx = np.linspace(0, cfg.test_frames - 1, k).astype(int)
-    x, x0, a = test["image"][idx], test["image"][test["x0_index"][idx]], torch.as_tensor(test["action"][idx])
-    save_grid(os.path.join(out, "reconstructions.png"),
-              [x, beta.decode(beta.encode(x)), cvae.decode(cvae.encode(x, x0)), p3.decode(p3.encode(x)),
-               test["next_image"][idx], p3.decode(p3.encode(x), a, k=1)],
-              ["real x_t", "beta-VAE", "CC-VAE (x0 = episode start)", "p3-VAE", "real x_t+1",
-               "p3-VAE k = 1: RK4(mu_I, a_t)"])
-    save_grid(os.path.join(out, "prior_samples.png"),
-              [beta.decode(beta.sample_prior(k)), cvae.decode(cvae.sample_prior(x0[:1], n=k)),
-               p3.decode(z_raw[:k]), p3.decode(z_sir[:k])],
-              ["beta-VAE z ~ N(0, I)", "CC-VAE [z, c(x0)]", "p3-VAE z ~ N(0, I)", "p3-VAE physics filter"])
-    env.close()
-
-
-def main(argv=None):
-    from pirig import add_config_args, config_from_args  # lazy: pirig imports this module
-
-    sys.stdout.reconfigure(line_buffering=True)  # progress lines show up when piped to a file
-    p = argparse.ArgumentParser(description=run_demo.__doc__.replace("\n    ", " "),
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--demo", metavar="ENV", required=True, choices=list(physics_module.PHYSICS),
-                   help="the env: " + ", ".join(physics_module.PHYSICS))
-    add_config_args(p, DemoConfig)
-    args = p.parse_args(argv)
-    run_demo(args.demo, config_from_args(args, DemoConfig))
-
-
-if __name__ == "__main__":
-    main()
