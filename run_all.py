@@ -406,8 +406,8 @@ def parse_args(argv):
     p.add_argument("--quick", action="store_true", help="tiny budget: all envs x methods, 1 seed, minutes")
     p.add_argument("--budget", choices=sorted(BUDGETS), default=None, help="named budget (--quick = --budget quick)")
     p.add_argument("--envs", nargs="+", default=list(envs.ENVS), choices=envs.ENVS, help="subset of the envs")
-    p.add_argument("--methods", nargs="+", default=list(pirig.METHODS), choices=pirig.METHODS,
-                   help="subset of the methods")
+    p.add_argument("--methods", nargs="+", default=list(pirig.METHODS), choices=[*pirig.METHODS, *ABLATIONS],
+                   help="subset of the methods (and of the ablations' names)")
     p.add_argument("--ablations", action="store_true", help="PI-RIG and its ablations instead of --methods")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default: 0 1 2; --quick: 0)")
     p.add_argument("--epochs", type=int, default=None, help="override the budget's RL epochs")
