@@ -20,7 +20,10 @@ goals are drawn, and the reward.
 
 Metrics at the last step of each evaluation episode: object and hand distance, VAE distance
 ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
-success; beyond the paper, the goal validity rate of the imagined goals (an independent judge).
+success; beyond the paper, the share of episodes that moved the object, the "not moved" reference,
+and the goal validity rate of the imagined goals: the share a valid simulator state explains, by
+render-and-compare (`render_compare`). Config's sampler, her_env_goals, w_*, stop_gradient and
+rig_labels switch PI-RIG's parts off one at a time (the ablations of run_all.py).
 """
 import argparse
 import csv
@@ -160,10 +163,20 @@ def collect_dataset(env, cfg):
 
 
 def fit_vae(method, env, data, cfg, log=print):
-    """Fig. 1 stage 2: the method's image model trained on the exploration frames -> (model, history)."""
+    """Fig. 1 stage 2: the method's image model trained on the exploration frames -> (model, history);
+    cached per (env, seed) under what decides it, so an ablation of the sampler reuses PI-RIG's."""
     model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], **vae_options(cfg))
-    vae_data = vae.prepare_data(data, cfg.labelled_fraction, seed=cfg.seed)
-    return model, vae.train_vae(model, vae_data, cfg.vae_epochs, cfg.vae_batch, seed=cfg.seed, log=log)
+    decides = [method, cfg.n_collect, cfg.labelled_fraction, cfg.vae_epochs, cfg.vae_batch, *vae_options(cfg).values()]
+    path = cfg.cache_dir and os.path.join(cfg.cache_dir, "vae_" + "_".join(map(str, decides)).replace(" ", "") + ".pt")
+
+    def make():
+        vae_data = vae.prepare_data(data, cfg.labelled_fraction, seed=cfg.seed)
+        return dict(model=model.state_dict(), history=vae.train_vae(model, vae_data, cfg.vae_epochs, cfg.vae_batch,
+                                                                    seed=cfg.seed, log=log))
+
+    fit = cached(path, make, lambda p: torch.load(p, weights_only=True), save_torch_atomic)
+    model.load_state_dict(fit["model"])
+    return model.eval(), fit["history"]
 
 
 def vae_options(cfg):
@@ -497,8 +510,8 @@ def evaluate(env, space, agent, eval_goals, seeds):
 
 
 class StateRegressor(nn.Module):
-    """Independent judge of imagined goals: a conv net trained on labelled real frames, sharing
-    nothing with any method's VAE; it predicts normalised states."""
+    """The validity judge's reader: a conv net trained on real frames and their states, sharing nothing
+    with any method's VAE; it predicts normalised states."""
 
     def __init__(self, state_mean, state_std):
         super().__init__()
@@ -561,11 +574,9 @@ def render_compare(judge, env, images, sweeps=5):
 
 
 def train_state_regressor(data, env, cfg, log=print):
-    """The goal-validity judge of one (env, seed): a state regressor fitted on 90% of the frames, and
-    the render-and-compare threshold tau = the 95th percentile of the distance of held-out real
-    frames (half of the rest; calibrated per env and seed on real frames, so no method can loosen it).
-    Returns dict(model, tau, error: held-out mean abs error per state component, and the acceptance
-    rates of the other held-out real frames, of the empty scene and of hand-made invalid states)."""
+    """The validity judge of one (env, seed): a state regressor fitted on 90% of the frames and tau, the
+    95th percentile of render_compare's distance on half of the rest (real frames: no method sets it)
+    -> dict(model, tau, error per state component, acceptance of the other half and of the empty scene)."""
     seed = seeds_of(cfg).judge
     seed_everything(seed)
     rng = np.random.default_rng(seed)

@@ -7,12 +7,13 @@
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
 
-Results layout: OUT/<env>/<method>/seed<k>/{progress.csv, final.json, vae.pt,
-agent.pt, imagined_goals.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the exploration
+Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt,
+imagined_goals.png, reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the exploration
 data and the goal-validity judge of one (env, seed), which every method of that seed shares.
 A run with final.json is finished and skipped on rerun; every file is written atomically, so an
 interrupted run_all restarts the unfinished runs cleanly. OUT/report.md holds Table 1 (mean and
-95% CI over seeds, beside the paper's numbers), the goal validity rates and links to the figures.
+95% CI over seeds, beside the paper's numbers and a "not moved" reference), the goal validity rates
+with the judges' acceptance rates, the ablations with their paired differences, and the figures.
 This module contains no algorithm code: it calls pirig.train.
 """
 import argparse
