@@ -529,17 +529,27 @@ class StateRegressor(nn.Module):
         return torch.cat([self(x[i:i + 256]) * self.std + self.mean for i in range(0, len(x), 256)]).numpy()
 
 
-def lowpass_centred(images, sigma=2.0):
-    """Images (uint8 frames or decoded (B, 3, 84, 84)) through one Gaussian low-pass (sigma px, 13
-    taps, edges replicated) with each channel's mean removed -> (B, 3, 84, 84): what is left is where
-    the objects are, neither the blur a VAE adds nor a uniform tint of the background."""
+def gaussian_blur(x, sigma):
+    """(N, 1, H, W) through a separable Gaussian of sigma px (3 sigma each side, edges replicated)."""
+    r = int(3 * sigma)
+    k = torch.exp(-torch.arange(-r, r + 1.0) ** 2 / (2 * sigma ** 2))
+    k = (k / k.sum()).view(1, 1, 1, -1)
+    x = nn.functional.pad(x, (r, r, r, r), mode="replicate")
+    return nn.functional.conv2d(nn.functional.conv2d(x, k), k.transpose(2, 3))
+
+
+def band_pass(images, fine=2.0, coarse=8.0):
+    """Images (uint8 frames or decoded (B, 3, 84, 84)) -> (B, 3, 84, 84) band-passed per channel: a
+    Gaussian low-pass of `fine` px minus one of about `coarse` px (a difference of Gaussians, zero gain
+    for a constant). What is left is where the objects are, neither the blur a VAE adds nor a tint or
+    gradient of the background."""
     x = vae.as_image_tensor(images)
-    k = torch.exp(-(torch.arange(13.0) - 6) ** 2 / (2 * sigma ** 2))
-    k = (k / k.sum()).view(1, 1, 1, 13)
     B, C, H, W = x.shape
-    x = nn.functional.pad(x.reshape(B * C, 1, H, W), (6, 6, 6, 6), mode="replicate")
-    x = nn.functional.conv2d(nn.functional.conv2d(x, k), k.transpose(2, 3)).reshape(B, C, H, W)
-    return x - x.mean((2, 3), keepdim=True)
+    x = x.reshape(B * C, 1, H, W)
+    # the coarse blur at a quarter of the resolution (4x4 means, then sigma / 4), upsampled: ~10x cheaper
+    coarse = nn.functional.interpolate(gaussian_blur(nn.functional.avg_pool2d(x, 4), coarse / 4), size=(H, W),
+                                       mode="bilinear", align_corners=False)
+    return (gaussian_blur(x, fine) - coarse).reshape(B, C, H, W)
 
 
 @torch.no_grad()
@@ -548,12 +558,12 @@ def render_compare(judge, env, images, sweeps=5):
     (distances (B,), its renders (B, 84, 84, 3) uint8). Start from the judge's reading moved to the
     nearest valid state (env.nearest_valid); refine it by coordinate descent on the distance, steps
     from 2x the regressor's held-out error per component, halved each sweep. Distance: L2 between
-    the image and the render after lowpass_centred. An image is valid when it is at most judge["tau"]."""
-    target = torch.cat([lowpass_centred(images[i:i + 256]) for i in range(0, len(images), 256)])
+    the image and the render after band_pass. An image is valid when it is at most judge["tau"]."""
+    target = torch.cat([band_pass(images[i:i + 256]) for i in range(0, len(images), 256)])
 
     def score(states, rows):
         r = np.stack([env.render(s) for s in states[rows]])
-        d = torch.cat([(target[rows[i:i + 256]] - lowpass_centred(r[i:i + 256])).flatten(1).norm(dim=1)
+        d = torch.cat([(target[rows[i:i + 256]] - band_pass(r[i:i + 256])).flatten(1).norm(dim=1)
                        for i in range(0, len(r), 256)])
         return d.numpy(), r
 
@@ -616,7 +626,7 @@ def accept_rate(judge, env, images):
 def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (seeded apart from the
     methods' data) and cached beside the data."""
-    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_{cfg.judge_frames}_{cfg.regressor_epochs}.pt")
+    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_bp_{cfg.judge_frames}_{cfg.regressor_epochs}.pt")
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code
         save_torch_atomic({**judge, "model": judge["model"].state_dict()}, p)
@@ -666,7 +676,8 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     """Fig. 1 for one (env, method, seed): data -> VAE -> RL with the method's goals -> evaluation.
 
     Writes to out_dir (if given): progress.csv (one row per epoch), final.json, vae.pt, agent.pt,
-    imagined_goals.png. Returns the final metrics dict.
+    imagined_goals.png, reconstructions.png. Returns the final metrics dict (cfg.epochs = 0: the
+    VAE, its pictures and its validity rate only).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")

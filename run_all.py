@@ -24,6 +24,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 
@@ -434,6 +435,7 @@ def parse_args(argv):
 
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill = Ctrl-C: the workers stop too
     if not args.report_only:
         runs = shard(plan(args.envs, args.methods, args.seeds), *args.shard)
         print(f"{len(runs)} run(s), budget '{args.budget}', {args.workers} worker(s), results in {args.out}/")

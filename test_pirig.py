@@ -1179,6 +1179,14 @@ def test_every_method_runs_end_to_end(method, tmp_path, shared_cache):
     assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]  # atomic writes leave no temp files
 
 
+def test_zero_epochs_trains_only_the_vae_and_draws_it(tmp_path, shared_cache):
+    cfg = dataclasses.replace(tiny_config(cache_dir=shared_cache), epochs=0)
+    final = pirig.train("pusher", "rig", cfg, str(tmp_path), log=lambda s: None)
+    assert "object_distance" not in final and 0.0 <= final["goal_validity_rate"] <= 1.0
+    assert {"imagined_goals.png", "reconstructions.png", "vae.pt"} <= set(os.listdir(tmp_path))
+    assert not os.path.exists(tmp_path / "progress.csv")
+
+
 def test_sir_draw_frequencies_match_P_times_R():
     P = np.array([0.9, 0.5, 0.05, 0.7, 0.0, 0.3])
     R = np.array([0.2, 0.8, 1.0, 0.5, 0.9, 0.1])
@@ -1337,7 +1345,7 @@ def test_render_and_compare_accepts_real_frames_and_rejects_empty_and_invalid_on
     assert pirig.accept_rate(judge, env, env.render_empty()[None]) == 0.0  # nothing moving in the image
     assert pirig.accept_rate(judge, env, frames(invalid)) <= 0.1
     x = vae.as_image_tensor(frames(valid[60:64]))  # a uniform tint changes nothing after the filter
-    assert (pirig.lowpass_centred(x) - pirig.lowpass_centred(x + 0.1)).abs().max() < 1e-5
+    assert (pirig.band_pass(x) - pirig.band_pass(x + 0.1)).abs().max() < 1e-5
 
 
 def test_skew_weights_favour_rare_frames():

@@ -675,10 +675,8 @@ def batch_indices(data, batch_size, rng, labelled_share=None):
             for _ in range(max(1, n // batch_size))]
 
 
-def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print,
-              seed: int = 0, max_seconds: float | None = None):
-    """Adam on model.loss over prepared data -> history (one dict per epoch, logged with images/s);
-    max_seconds stops early (checked after every batch), so a demo can give each model a time budget."""
+def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print, seed: int = 0):
+    """Adam on model.loss over prepared data -> history (one dict per epoch, logged with images/s)."""
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
     rng = np.random.default_rng(seed)
@@ -695,8 +693,6 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
             for k, v in info.items():
                 sums[k] = sums.get(k, 0.0) + v
             count, n_img = count + 1, n_img + len(idx)
-            if max_seconds is not None and time.time() - t_start > max_seconds:
-                break
         row = {k: v / max(count, 1) for k, v in sums.items()}
         row.update(epoch=epoch, images_per_s=n_img / max(time.time() - t0, 1e-9),
                    seconds=time.time() - t_start)
@@ -704,7 +700,5 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
         if log is not None:
             terms = " ".join(f"{k} {row[k]:.4g}" for k in sorted(sums))
             log(f"[{type(model).__name__}] epoch {epoch} | {terms} | {row['images_per_s']:.0f} img/s")
-        if max_seconds is not None and time.time() - t_start > max_seconds:
-            break
     model.eval()
     return history
