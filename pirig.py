@@ -158,7 +158,7 @@ def collect_dataset(env, cfg):
         with np.load(p) as z:
             return {k: z[k] for k in z.files}
 
-    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"data_{cfg.n_collect}.npz")
+    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"data_{env.name}_{cfg.n_collect}.npz")
     return cached(path, make, load, save)
 
 
@@ -166,7 +166,7 @@ def fit_vae(method, env, data, cfg, log=print):
     """Fig. 1 stage 2: the method's image model trained on the exploration frames -> (model, history);
     cached per (env, seed) under what decides it, so an ablation of the sampler reuses PI-RIG's."""
     model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], **vae_options(cfg))
-    decides = [method, cfg.n_collect, cfg.labelled_fraction, cfg.vae_epochs, cfg.vae_batch, *vae_options(cfg).values()]
+    decides = [env.name, method, cfg.n_collect, cfg.labelled_fraction, cfg.vae_epochs, cfg.vae_batch, *vae_options(cfg).values()]
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, "vae_" + "_".join(map(str, decides)).replace(" ", "") + ".pt")
 
     def make():
@@ -626,7 +626,7 @@ def accept_rate(judge, env, images):
 def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (seeded apart from the
     methods' data) and cached beside the data."""
-    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_bp_{cfg.judge_frames}_{cfg.regressor_epochs}.pt")
+    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_{env.name}_{cfg.judge_frames}_{cfg.regressor_epochs}.pt")
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code
         save_torch_atomic({**judge, "model": judge["model"].state_dict()}, p)

@@ -1440,7 +1440,7 @@ def test_shards_cover_every_run_once():
 
 @pytest.mark.parametrize("argv, needle", [
     (["--envs", "hopper"], "invalid choice: 'hopper' (choose from 'reacher', 'pusher', 'pickplace')"),
-    (["--methods", "her"], "invalid choice: 'her' (choose from 'pirig', 'rig', 'skewfit', 'ccrig', 'oracle')"),
+    (["--methods", "her"], "invalid choice: 'her' (choose from 'pirig', 'rig', 'skewfit', 'ccrig', 'oracle', 'pz_goals'"),
     (["--shard", "3/2"], "--shard takes i/n"),
     (["--shard", "x"], "--shard takes i/n"),
 ])
