@@ -479,8 +479,8 @@ def image_distance(x, x_goal):
 
 def eval_episode(env, space, agent, goal, x_goal, seed, frames=None):
     """One deterministic episode toward `goal` (goal image x_goal) -> (last obs, its info, the
-    agent's last observation, its goal); frames, if a list, collects the episode's images."""
-    obs, info = env.reset(seed=seed, goal=goal)
+    agent's last observation, its goal, the first obs); frames, if a list, collects the images."""
+    obs, info = first = env.reset(seed=seed, goal=goal)
     x0 = obs["image"]  # the episode's first frame: CC-RIG's context (ignored by the others)
     z_g, o = space.eval_goal(obs, x_goal, x0), space.observe(obs, x0)
     for _ in range(env.max_episode_steps):
@@ -490,7 +490,7 @@ def eval_episode(env, space, agent, goal, x_goal, seed, frames=None):
             frames.append(obs["image"])
         if terminated or truncated:
             break
-    return obs, info, o, z_g
+    return obs, info, o, z_g, first[0]
 
 
 def evaluate(env, space, agent, eval_goals, seeds):
@@ -499,8 +499,8 @@ def evaluate(env, space, agent, eval_goals, seeds):
     had the object stayed where the episode's (seeded) reset put it."""
     rows, obj = [], env.object_index
     for i, (goal, x_g) in enumerate(zip(*eval_goals)):
-        start = env.reset(seed=seeds.eval_reset + i, goal=goal, render=False)[0]["achieved_goal"][obj]
-        obs, info, z_T, z_g = eval_episode(env, space, agent, goal, x_g, seeds.eval_reset + i)
+        obs, info, z_T, z_g, first = eval_episode(env, space, agent, goal, x_g, seeds.eval_reset + i)
+        start = first["achieved_goal"][obj]
         rows.append(dict(object_distance=info["object_distance"], hand_distance=info["hand_distance"],
                          vae_distance=float(np.linalg.norm(z_T - z_g)) if space.latent else float("nan"),
                          image_distance=image_distance(obs["image"], x_g), success=float(info["success"]),
@@ -578,8 +578,9 @@ def render_compare(judge, env, images, sweeps=5):
             rows = np.flatnonzero(np.abs(cand - states).max(1) > 1e-7)  # the projection may undo a step
             if len(rows):
                 dc, rc = score(cand, rows)
-                better = rows[dc < d[rows]]
-                states[better], renders[better], d[better] = cand[better], rc[dc < d[rows]], dc[dc < d[rows]]
+                won = dc < d[rows]
+                better = rows[won]
+                states[better], renders[better], d[better] = cand[better], rc[won], dc[won]
     return d, renders
 
 
