@@ -59,7 +59,8 @@ class Config:
     steps_per_epoch: int = arg(1000, "env steps per epoch")
     explore_starts: float = arg(0.5, "share of training episodes from env.reset(explore=True)")
     n_candidates: int = arg(100, "N, candidates from p(z) per PI-RIG goal (Sec. 4.4 step 1)")
-    sampler: str = arg("PR", "PI-RIG's candidate weights: 'PR' (Eq. 11), 'P', 'R' or 'none' (p(z) alone)")
+    sampler: str = arg("PR", "PI-RIG's candidate weights: 'PR' (Eq. 11), 'P', 'R', 'top1' or 'none' (p(z))")
+    horizon: int = arg(0, "control steps of R's RK4 rollout (Eq. 11); 0: the episode length")
     her_env_goals: str = arg("sampler", "PI-RIG's HER 'env' goals: 'sampler' (an Eq. 11 pool) or 'prior' (N(0, I))")
     w_constraint: float = arg(10.0, "p3-VAE physics loss: weight of the constraint term (Alg. 1, l. 7)")
     w_ode: float = arg(10.0, "p3-VAE physics loss: weight of the ODE-consistency term")
@@ -73,7 +74,7 @@ class Config:
     skew_retrain_steps: int = arg(100, "gradient steps of one Skew-Fit retrain")
     eval_goals: int = arg(10, "fixed evaluation goals (the same for every method)")
     eval_seed: int = arg(10_000, "seed of the evaluation goals and resets, separate from training")
-    validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate")
+    validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate (0: no judge)")
     judge_frames: int = arg(2000, "exploration frames of the validity judge's own (the same at every budget)")
     regressor_epochs: int = arg(8, "passes of the validity judge's state regressor over its frames")
     oracle_goal: str = arg("object", "the Oracle's goal: the 'object' part of the env goal, or the whole 'state'")
@@ -87,16 +88,19 @@ class Config:
 class Seeds:
     run: int         # torch's global state (the VAE's, and TD3's initial weights), the training rng, prior draws
     data: int        # stage 1: the exploration data (shared by every method of an env and seed)
-    judge: int       # the validity judge's split and initialisation
+    judge: int       # the validity judge's frames and initialisation
+    judge_calib: int  # the judge's calibration frames: an exploration of their own (unseen by its regressor)
     agent: int       # TD3's exploration noise
     eval_goals: tuple  # the fixed evaluation goals
     eval_reset: int  # reset seed of evaluation episode 0; episode i resets with eval_reset + i
 
 
 def seeds_of(cfg):
-    """The derived seeds of a run (a prime stride keeps the evaluation resets of seeds apart)."""
+    """The derived seeds of a run (a prime stride keeps the evaluation resets of seeds apart; the
+    judge's offsets keep its frames apart from every seed's data)."""
     s = cfg.seed
-    return Seeds(run=s, data=s + 1, judge=s + 2, agent=s, eval_goals=(cfg.eval_seed, s),
+    return Seeds(run=s, data=s + 1, judge=1_000_000 + s, judge_calib=2_000_000 + s, agent=s,
+                 eval_goals=(cfg.eval_seed, s),
                  eval_reset=cfg.eval_seed + 7919 * s)
 
 
@@ -215,8 +219,9 @@ def pirig_scores(model, z, z_now, horizon):
     return P.reshape(B, N).numpy(), R.reshape(B, N).numpy()
 
 
-SAMPLER_WEIGHTS = {"PR": lambda P, R: P * R, "P": lambda P, R: P, "R": lambda P, R: R,
-                   "none": lambda P, R: np.ones_like(P)}  # Config.sampler: Eq. (11) and its ablations
+SAMPLER_WEIGHTS = {"PR": lambda P, R: P * R, "P": lambda P, R: P, "R": lambda P, R: R,  # Config.sampler:
+                   "top1": lambda P, R: (P * R == (P * R).max(-1, keepdims=True)) * 1.0,  # Eq. (11), ablations
+                   "none": lambda P, R: np.ones_like(P)}
 
 
 def pirig_goal(model, z_now, n_candidates, horizon, rng, generator, weights="PR"):
@@ -317,8 +322,8 @@ class PIRIGGoals(GoalSpace):
 
     def sample(self, z_now):
         """Eq. (11) goals, one per row of the current latents z_now."""
-        return pirig_goal(self.model, z_now, self.cfg.n_candidates, self.env.max_episode_steps, self.rng,
-                          self.generator, self.cfg.sampler)
+        return pirig_goal(self.model, z_now, self.cfg.n_candidates, self.cfg.horizon or self.env.max_episode_steps,
+                          self.rng, self.generator, self.cfg.sampler)
 
     def begin_epoch(self, seeds, explore):
         # All of the epoch's goals in one batched RK4 rollout, each from its own first frame
@@ -557,8 +562,8 @@ def render_compare(judge, env, images, sweeps=5):
     """Render-and-compare: the valid simulator state that best explains each image, and how well ->
     (distances (B,), its renders (B, 84, 84, 3) uint8). Start from the judge's reading moved to the
     nearest valid state (env.nearest_valid); refine it by coordinate descent on the distance, steps
-    from 2x the regressor's held-out error per component, halved each sweep. Distance: L2 between
-    the image and the render after band_pass. An image is valid when it is at most judge["tau"]."""
+    from 2x the regressor's error on new frames per component, halved each sweep. Distance: L2 between
+    the image and the render after band_pass (judge_accepts turns it into the verdict)."""
     target = torch.cat([band_pass(images[i:i + 256]) for i in range(0, len(images), 256)])
 
     def score(states, rows):
@@ -584,20 +589,18 @@ def render_compare(judge, env, images, sweeps=5):
     return d, renders
 
 
-def train_state_regressor(data, env, cfg, log=print):
-    """The validity judge of one (env, seed): a state regressor fitted on 90% of the frames and tau, the
-    95th percentile of render_compare's distance on half of the rest (real frames: no method sets it)
-    -> dict(model, tau, error per state component, acceptance of the other half and of the empty scene)."""
-    seed = seeds_of(cfg).judge
-    seed_everything(seed)
-    rng = np.random.default_rng(seed)
-    perm = rng.permutation(len(data["image"]))
-    test, train = perm[: len(perm) // 10], perm[len(perm) // 10:]
-    mean, std = vae.state_normaliser(data["state"][train])
+def train_state_regressor(data, calib, env, cfg, log=print):
+    """The validity judge of one (env, seed): a state regressor fitted on the frames of `data`, and tau,
+    the 95th percentile of render_compare's distance on half of `calib`, real frames of a separately
+    seeded exploration (no method sets tau, and the regressor has seen none of them) -> dict(model,
+    tau, error per state component, acceptance of calib's other half and of the empty scene)."""
+    seed_everything(seeds_of(cfg).judge)
+    rng = np.random.default_rng(seeds_of(cfg).judge)
+    mean, std = vae.state_normaliser(data["state"])
     model = StateRegressor(mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     target = torch.as_tensor((data["state"] - mean) / std, dtype=torch.float32)
-    t0 = time.time()
+    train, t0 = np.arange(len(target)), time.time()
     for epoch in range(cfg.regressor_epochs):
         rng.shuffle(train)
         for i in range(0, len(train) - 63, 64):
@@ -606,28 +609,41 @@ def train_state_regressor(data, env, cfg, log=print):
             opt.zero_grad()
             loss.backward()
             opt.step()
-    calib, check = test[: len(test) // 2], test[len(test) // 2:]
-    err = np.abs(model.eval().predict(data["image"][calib]) - data["state"][calib]).mean(0)
+    half = len(calib["image"]) // 2  # tau from the first half of the segments, the check on the rest
+    err = np.abs(model.eval().predict(calib["image"][:half]) - calib["state"][:half]).mean(0)
     names = envs.SCENE[env.name]["state_names"]
     judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)})
-    judge["tau"] = float(np.quantile(render_compare(judge, env, data["image"][calib])[0], 0.95))
-    judge.update(real_accept=accept_rate(judge, env, data["image"][check]),
+    judge["tau"] = float(np.quantile(render_compare(judge, env, calib["image"][:half])[0], 0.95))
+    judge.update(real_accept=accept_rate(judge, env, calib["image"][half:]),
                  empty_accept=accept_rate(judge, env, env.render_empty()[None]))
-    log(f"[validity judge] {cfg.regressor_epochs} epochs in {time.time() - t0:.0f} s | held-out mean abs error "
-        + " ".join(f"{k} {e:.4f}" for k, e in zip(names, err)) + f" | tau {judge['tau']:.2f} | accepts "
-        f"held-out real frames {judge['real_accept']:.3f}, the empty scene {judge['empty_accept']:.0f}")
+    log(f"[validity judge] {cfg.regressor_epochs} epochs in {time.time() - t0:.0f} s | mean abs error on new "
+        "frames " + " ".join(f"{k} {e:.4f}" for k, e in zip(names, err)) + f" | tau {judge['tau']:.2f} | accepts "
+        f"new real frames {judge['real_accept']:.3f}, the empty scene {judge['empty_accept']:.0f}")
     return judge
+
+
+def judge_accepts(judge, env, images):
+    """The judge's verdict -> (accepted (B,) bool, renders): an image is physically valid when the render
+    of the valid state that best explains it (render_compare) is within tau of it, and nearer to it than
+    the empty scene is (an image whose objects faded away is explained best by no objects at all)."""
+    d, renders = render_compare(judge, env, images)
+    empty = band_pass(env.render_empty()[None])
+    d_empty = torch.cat([(band_pass(images[i:i + 256]) - empty).flatten(1).norm(dim=1)
+                         for i in range(0, len(images), 256)]).numpy()
+    return (d <= judge["tau"]) & (d < d_empty), renders
 
 
 def accept_rate(judge, env, images):
     """Share of images the render-and-compare judge accepts as physically valid."""
-    return float((render_compare(judge, env, images)[0] <= judge["tau"]).mean())
+    return float(judge_accepts(judge, env, images)[0].mean())
 
 
 def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (seeded apart from the
-    methods' data) and cached beside the data."""
-    path = cfg.cache_dir and os.path.join(cfg.cache_dir, f"judge_{env.name}_{cfg.judge_frames}_{cfg.regressor_epochs}.pt")
+    methods' data, in short segments of 10 steps for many different states) and calibrated on every 5th
+    frame of another exploration of 2000 frames in 20 segments, as the methods' data; cached."""
+    name = f"judge_{env.name}_{cfg.judge_frames}+calib_{cfg.regressor_epochs}.pt"
+    path = cfg.cache_dir and os.path.join(cfg.cache_dir, name)
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code
         save_torch_atomic({**judge, "model": judge["model"].state_dict()}, p)
@@ -639,9 +655,10 @@ def validity_judge(env, cfg, log=print):
         return {**judge, "model": model.eval()}
 
     def make():
-        data = envs.collect(env, cfg.judge_frames, np.random.default_rng(seeds_of(cfg).judge),
-                            physics.PHYSICS[env.name].act, log=log)
-        return train_state_regressor(data, env, cfg, log)
+        seeds, act = seeds_of(cfg), physics.PHYSICS[env.name].act
+        data = envs.collect(env, cfg.judge_frames, np.random.default_rng(seeds.judge), act, reset_every=10, log=log)
+        calib = envs.collect(env, 2000, np.random.default_rng(seeds.judge_calib), act, log=None)  # as the methods'
+        return train_state_regressor(data, {k: v[::5] for k, v in calib.items()}, env, cfg, log)
 
     return cached(path, make, load, save)
 
@@ -740,7 +757,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
             write_csv_atomic(os.path.join(out_dir, "progress.csv"), history)
 
     validity = dict(goal_validity_rate=None, regressor_error=None)
-    if space.latent:
+    if space.latent and cfg.validity_goals:
         validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
     final = dict(env=env_name, method=method, seed=cfg.seed, **(history[-1] if history else {}), **validity,
                  vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
@@ -795,18 +812,17 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
     with torch.no_grad():
         images = space.model.decode(space.imagined(cfg.validity_goals, data))  # (n, 3, 84, 84)
         recon = space.model.decode(space.model.encode(real))
-    d, renders = render_compare(judge, env, images)
-    valid = d <= judge["tau"]
-    d_rec = render_compare(judge, env, recon)[0]
+    valid, renders = judge_accepts(judge, env, images)
+    recon_valid = judge_accepts(judge, env, recon)[0]
     out = dict(goal_validity_rate=float(valid.mean()), judge_real_accept=judge["real_accept"],
-               judge_empty_accept=judge["empty_accept"], recon_accept=float((d_rec <= judge["tau"]).mean()),
+               judge_empty_accept=judge["empty_accept"], recon_accept=float(recon_valid.mean()),
                judge_tau=judge["tau"], regressor_error=judge["error"])
     log(f"[{tag}] goal validity rate {valid.mean():.3f} of {len(valid)} imagined goals | judge accepts real "
         f"frames {out['judge_real_accept']:.3f}, the empty scene {out['judge_empty_accept']:.0f}, this "
         f"method's reconstructions {out['recon_accept']:.3f}")
     if out_dir:  # each imagined goal beside the judge's render; each real frame beside its reconstruction
         save_pairs(images, renders, valid, os.path.join(out_dir, "imagined_goals.png"))
-        save_pairs(real, recon, d_rec <= judge["tau"], os.path.join(out_dir, "reconstructions.png"))
+        save_pairs(real, recon, recon_valid, os.path.join(out_dir, "reconstructions.png"))
     return out
 
 
@@ -879,14 +895,16 @@ def main(argv=None):
     p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1), or --watch a finished run.")
     p.add_argument("--env", default="pusher", choices=envs.ENVS, help="the environment")
     p.add_argument("--method", default="pirig", choices=METHODS, help="the method")
-    p.add_argument("--out", default="", help="run folder for progress.csv, final.json, checkpoints")
+    p.add_argument("--out", default="", help="run folder for progress.csv, final.json, checkpoints "
+                   "(default: results/single/ENV/METHOD/seedN; an existing run there is overwritten)")
     p.add_argument("--watch", metavar="RUN_DIR", help="write RUN_DIR/watch.gif of a finished run and exit")
     add_config_args(p, Config)
     args = p.parse_args(argv)
     if args.watch:
         print(watch(args.watch))
         return
-    final = train(args.env, args.method, config_from_args(args), args.out or None)
+    out = args.out or os.path.join("results", "single", args.env, args.method, f"seed{args.seed}")
+    final = train(args.env, args.method, config_from_args(args), out)
     print(json.dumps({k: v for k, v in final.items() if k not in ("config", "eval_goals")}, indent=1))
 
 

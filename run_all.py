@@ -6,6 +6,7 @@
     python run_all.py --ablations --budget medium --envs reacher pusher  # PI-RIG's parts switched off
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
+    python run_all.py --goal-stats RUN_DIR    # PI-RIG's goals under each sampler weighting (coursework)
 
 Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt,
 imagined_goals.png, reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the exploration
@@ -30,6 +31,7 @@ import time
 
 import matplotlib
 import numpy as np
+import torch
 
 import envs
 import pirig
@@ -321,7 +323,7 @@ def validity_lines(res, env_name):
         judges.update({f["seed"]: f for f in finals})
     lines.append("")
     for seed, f in sorted(judges.items()):
-        lines.append(f"- judge of seed {seed}: accepts {f['judge_real_accept']:.2f} of held-out real frames and "
+        lines.append(f"- judge of seed {seed}: accepts {f['judge_real_accept']:.2f} of new real frames and "
                      f"{f['judge_empty_accept']:.0f} of the empty scene (tau {f['judge_tau']:.2f}); regressor "
                      "error " + ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()))
     return lines + [""]
@@ -403,6 +405,36 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"run_all.py: {message}\n")
 
 
+@torch.no_grad()
+def goal_stats(run_dir, n_candidates=None, horizon=None, n_starts=100):
+    """PI-RIG's Eq. (11) goals under every candidate weighting of Config.sampler, through the p3-VAE of a
+    finished run, from n_starts seeded exploration starts; every weighting draws from the same candidates
+    and scores -> {sampler: dict(valid, from_start, spread)}: the share of goals whose physical state
+    f_I^theta(z_I) is valid (env.is_valid), the object's mean distance from where it starts and the
+    spread of its goal positions (mean std per axis), in metres."""
+    env, cfg, space, _ = pirig.load_run(run_dir)
+    if not isinstance(space, pirig.PIRIGGoals):
+        raise ValueError(f"goal statistics read the p3-VAE's physical state: {run_dir} is not a pirig run")
+    model, obj, N = space.model, env._goal_index[env.object_index], n_candidates or cfg.n_candidates
+    starts = np.stack([env.reset(seed=i, explore=True)[0]["image"] for i in range(n_starts)])
+    z_now = model.encode(starts).numpy()
+    z = model.sample_prior(n_starts * N, generator=torch.Generator().manual_seed(0)).reshape(n_starts, N, -1)
+    P, R = pirig.pirig_scores(model, z, z_now, horizon or cfg.horizon or env.max_episode_steps)
+
+    def states(z):  # latents -> physical states (n, S) through f_I^theta and the physics layer
+        return model.physics.to_ode(model.physical_state(torch.as_tensor(z)))[:, :env.state_dim].numpy()
+
+    s_now, stats = states(z_now), {}
+    for name, weights in pirig.SAMPLER_WEIGHTS.items():
+        w, rng = weights(P, R), np.random.default_rng(0)  # and the same random numbers for each
+        s_goal = states(z[np.arange(n_starts), [pirig.sir_draw(w[b], rng) for b in range(n_starts)]])
+        stats[name] = dict(valid=float(np.mean([env.is_valid(g) for g in s_goal])),
+                           from_start=float(np.linalg.norm(s_goal[:, obj] - s_now[:, obj], axis=1).mean()),
+                           spread=float(s_goal[:, obj].std(0).mean()))
+    env.close()
+    return stats
+
+
 def parse_args(argv):
     p = OneLineParser(description="Run every comparison of the PI-RIG paper and write the report.")
     p.add_argument("--quick", action="store_true", help="tiny budget: all envs x methods, 1 seed, minutes")
@@ -417,6 +449,10 @@ def parse_args(argv):
     p.add_argument("--out", default=None, help="results folder (default: results, --quick: results_quick)")
     p.add_argument("--shard", default=None, help="i/n: run only the i-th of n slices of the runs")
     p.add_argument("--report-only", action="store_true", help="only aggregate the finished runs under --out")
+    p.add_argument("--goal-stats", metavar="RUN_DIR", help="print the Eq. (11) goal statistics of a finished pirig run "
+                   "under every sampler weighting (pirig.Config.sampler), then exit")
+    p.add_argument("--horizon", type=int, default=None, help="with --goal-stats: R's horizon (default: the run's)")
+    p.add_argument("--n-candidates", type=int, default=None, help="with --goal-stats: N (default: the run's)")
     args = p.parse_args(argv)
     if args.workers < 1:
         p.exit(2, "run_all.py: --workers must be >= 1\n")
@@ -436,6 +472,11 @@ def parse_args(argv):
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill = Ctrl-C: the workers stop too
+    if args.goal_stats:
+        print("sampler  valid  object from start (m)  spread (m)")
+        for name, st in goal_stats(args.goal_stats, args.n_candidates, args.horizon).items():
+            print(f"{name:7s}  {st['valid']:.3f}  {st['from_start']:21.3f}  {st['spread']:10.3f}")
+        return
     if not args.report_only:
         runs = shard(plan(args.envs, args.methods, args.seeds), *args.shard)
         print(f"{len(runs)} run(s), budget '{args.budget}', {args.workers} worker(s), results in {args.out}/")

@@ -9,6 +9,9 @@ import dataclasses
 import json
 import math
 import os
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -1187,6 +1190,25 @@ def test_zero_epochs_trains_only_the_vae_and_draws_it(tmp_path, shared_cache):
     assert not os.path.exists(tmp_path / "progress.csv")
 
 
+def test_goal_stats_of_a_vae_only_run_show_what_each_sampler_weighting_does(tmp_path, shared_cache):
+    cfg = dataclasses.replace(tiny_config(cache_dir=shared_cache), epochs=0, validity_goals=0)
+    final = pirig.train("pusher", "pirig", cfg, str(tmp_path), log=lambda s: None)
+    assert final["goal_validity_rate"] is None  # validity_goals = 0: no judge
+    pirig.train("pusher", "oracle", cfg, str(tmp_path / "oracle"), log=lambda s: None)
+    with pytest.raises(ValueError, match="not a pirig run"):
+        run_all.goal_stats(str(tmp_path / "oracle"))
+    stats = run_all.goal_stats(str(tmp_path), n_candidates=40, horizon=1, n_starts=40)
+    assert list(stats) == list(pirig.SAMPLER_WEIGHTS)
+    # one control step moves the hand 2 cm: R keeps the goal's puck nearer its start than p(z) does
+    assert stats["P"]["valid"] > stats["none"]["valid"]  # P filters out invalid physical states
+    assert stats["R"]["from_start"] < 0.9 * stats["none"]["from_start"]
+    assert stats["PR"]["from_start"] < 0.9 * stats["P"]["from_start"]
+    assert stats["top1"]["spread"] <= stats["PR"]["spread"] + 1e-9
+    P, R = np.array([[0.2, 0.9, 0.5], [0.3, 0.1, 0.3]]), np.array([[1.0, 0.5, 0.9], [0.2, 1.0, 0.2]])
+    top1 = pirig.SAMPLER_WEIGHTS["top1"](P, R)  # the best candidate; ties share the draw
+    np.testing.assert_array_equal(top1, [[0, 1, 1], [0, 1, 0]])
+
+
 def test_sir_draw_frequencies_match_P_times_R():
     P = np.array([0.9, 0.5, 0.05, 0.7, 0.0, 0.3])
     R = np.array([0.2, 0.8, 1.0, 0.5, 0.9, 0.1])
@@ -1490,3 +1512,40 @@ def test_report_lists_judges_not_moved_reference_and_paired_ablations(tmp_path):
     assert "Did not move the object: RIG " in report
     row = next(line for line in report.splitlines() if line.startswith("| pz_goals | 3 |"))
     assert "| 0.051 ± 0.002 | 0.020 ± 0.000 |" in row  # mean, then the paired difference (exactly 0.02)
+
+
+# ------------------------------------------------------------------ coursework
+# Each exercise of published/COURSEWORK.md is a patch; for the "write this function" ones the named
+# test is the student's check (it passes on this code and must fail once the patch is applied); the
+# experiments (None) print a figure instead, so here they only have to apply.
+COURSEWORK_CHECKS = {"rk4_euler": "rk4_global", "stop_gradient": "stops_gradient_to_decoder", "sir_top1": "sir_draw",
+                     "fk_elbow": "layout_and_keypoints and reacher", "no_energy": "energy_term",
+                     "no_reachability": None, "her_off": None}
+
+
+def _pytest_in(folder, select):
+    """Return code of `pytest -k select` on the test file copied into folder (1: some test failed)."""
+    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-k", select,
+                           "test_pirig.py"], cwd=folder, capture_output=True).returncode
+
+
+def test_every_coursework_patch_applies_and_flips_its_check(tmp_path):
+    here = os.path.dirname(os.path.abspath(__file__))
+    folder = os.path.join(here, "published", "coursework")
+    assert sorted(f[:-6] for f in os.listdir(folder) if f.endswith(".patch")) == sorted(COURSEWORK_CHECKS)
+
+    def copy_code(name):
+        os.mkdir(tmp_path / name)
+        for f in os.listdir(here):
+            if f.endswith(".py"):
+                shutil.copy(os.path.join(here, f), tmp_path / name)
+        return tmp_path / name
+
+    checks = [c for c in COURSEWORK_CHECKS.values() if c]
+    assert _pytest_in(copy_code("unpatched"), " or ".join(f"({c})" for c in checks)) == 0  # all pass here
+    for name, check in COURSEWORK_CHECKS.items():
+        copy, patch = copy_code(name), os.path.join(folder, f"{name}.patch")
+        subprocess.run(["git", "apply", "--check", patch], cwd=copy, check=True)
+        if check:
+            subprocess.run(["git", "apply", patch], cwd=copy, check=True)
+            assert _pytest_in(copy, check) == 1, f"{name}.patch leaves its check ({check}) passing"
