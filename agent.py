@@ -60,9 +60,7 @@ class TD3Config:
 # --------------------------------------------------------------------------- networks
 def mlp(sizes, out_act=None):
     """Fully connected ReLU net; `sizes` = (in, hidden..., out)."""
-    layers = []
-    for n_in, n_out in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(n_in, n_out), nn.ReLU()]
+    layers = [m for n_in, n_out in zip(sizes[:-1], sizes[1:]) for m in (nn.Linear(n_in, n_out), nn.ReLU())]
     return nn.Sequential(*layers[:-1], *([] if out_act is None else [out_act]))  # no ReLU after the output
 
 
@@ -132,8 +130,7 @@ def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_no
     terminal only: a time-limit cut must bootstrap (done = 0). eps: given (tests) or torch's global RNG."""
     with torch.no_grad():
         a_targ = pi_targ(next_x)
-        if eps is None:
-            eps = torch.randn_like(a_targ)
+        eps = torch.randn_like(a_targ) if eps is None else eps
         epsilon = (target_noise * eps).clamp(-noise_clip, noise_clip)
         a2 = (a_targ + epsilon).clamp(-1.0, 1.0)  # the target action clipped to the action box
         q_pi_targ = torch.min(q1_targ(next_x, a2), q2_targ(next_x, a2))
@@ -187,8 +184,7 @@ class TD3:
         self.goal_norm = Normalizer(goal_dim, cfg.norm_clip, enabled=cfg.normalize)
         # fused Adam: the same update rule in one kernel per step (faster on a CPU)
         self.pi_opt = torch.optim.Adam(self.pi.parameters(), lr=cfg.lr_actor, fused=True)
-        q_params = [*self.q1.parameters(), *self.q2.parameters()]
-        self.q_opt = torch.optim.Adam(q_params, lr=cfg.lr_critic, fused=True)
+        self.q_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr_critic, fused=True)
         self.n_updates = 0
 
     @torch.no_grad()
@@ -288,16 +284,12 @@ class HERBuffer:
         self.n_episodes = 0  # episodes ever added; slot of the next one = n_episodes % n_slots
         self._cum = np.zeros(0, np.int64)
 
-    def __len__(self):
-        return int(self.length.sum())
-
     def add_episode(self, obs, achieved_goal, action, goal, terminated=None, images=None):
         """Store one episode: obs/achieved_goal (T+1, .), action (T, A), goal (G,) or (T, G)."""
         action, obs, achieved_goal = (np.asarray(v, np.float32) for v in (action, obs, achieved_goal))
         T = action.shape[0]
         if not 1 <= T <= self.horizon or action.shape != (T, self.action_dim):
-            raise ValueError(f"action must be (T, {self.action_dim}) with 1 <= T <= {self.horizon}, "
-                             f"got {action.shape}")
+            raise ValueError(f"action must be (T, {self.action_dim}) with 1 <= T <= {self.horizon}, got {action.shape}")
         if obs.shape != (T + 1, self.obs_dim) or achieved_goal.shape != (T + 1, self.goal_dim):
             raise ValueError(f"obs/achieved_goal must be ({T + 1}, {self.obs_dim}) / ({T + 1}, "
                              f"{self.goal_dim}), got {obs.shape} / {achieved_goal.shape}")
@@ -349,13 +341,10 @@ class HERBuffer:
 
     def relabel_all(self, encode_fn, chunk=1024):
         """Re-encode every stored image: encode_fn(uint8 (N, *image_shape)) -> obs (N, O), used as
-        both obs and achieved_goal, or a pair (obs, achieved_goal). Rollout goals are kept."""
+        both obs and achieved_goal. Rollout goals are kept."""
         if self.images is None:
             raise ValueError("relabel_all needs a buffer built with image_shape")
         idx = self.frame_index()
         for i in range(0, len(idx), chunk):
             e, t = idx[i:i + chunk, 0], idx[i:i + chunk, 1]
-            out = encode_fn(self.images[e, t])
-            obs, ag = out if isinstance(out, tuple) else (out, out)
-            self.obs[e, t] = np.asarray(obs, np.float32)
-            self.achieved_goal[e, t] = np.asarray(ag, np.float32)
+            self.obs[e, t] = self.achieved_goal[e, t] = np.asarray(encode_fn(self.images[e, t]), np.float32)

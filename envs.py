@@ -305,10 +305,8 @@ class GoalEnv:
 
     # -- episode -------------------------------------------------------------------------------
     def reset(self, seed=None, goal=None, render=True, explore=False):
-        """Nominal reset (multiworld's fixed reset plus a little noise), or with explore=True from
-        collect's exploration start (a random valid configuration, half of the time with the hand
-        next to the object), which a share of every method's training episodes use
-        (pirig.Config.explore_starts); evaluation episodes always start nominal."""
+        """Nominal reset (multiworld's fixed reset plus a little noise), or with explore=True from collect's
+        exploration start (a share pirig.Config.explore_starts of training episodes); evaluation is nominal."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.set_state(_exploration_start(self, self.rng) if explore else self._initial_state(self.rng))
@@ -365,8 +363,7 @@ class GoalEnv:
         """{name: magnitude >= 0 (m or rad)}; floats for a (S,) state, (N,) arrays for (N, S)."""
         s = np.asarray(state, dtype=np.float64)
         if s.shape[-1] != self.state_dim or s.ndim not in (1, 2):
-            raise ValueError(f"{self.name}: state must be (S,) or (N, S) with S = {self.state_dim}, "
-                             f"got {s.shape}")
+            raise ValueError(f"{self.name}: state must be (S,) or (N, S) with S = {self.state_dim}, got {s.shape}")
         v = self._violations(np.atleast_2d(s))
         return {k: float(x[0]) for k, x in v.items()} if s.ndim == 1 else v
 
@@ -465,12 +462,9 @@ class Reacher(GoalEnv):
         (l1, l2), base = self.scene["link_lengths"], np.asarray(self.scene["base_xy"])
         p = tip - base
         c2 = np.clip((np.sum(p * p, -1) - l1 * l1 - l2 * l2) / (2 * l1 * l2), -1.0, 1.0)
-        sols = []
-        for sign in (1.0, -1.0):
-            q2 = sign * np.arccos(c2)
-            q1 = np.arctan2(p[:, 1], p[:, 0]) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
-            sols.append(np.stack([np.angle(np.exp(1j * q1)), q2], -1))  # q1 wrapped to (-pi, pi]
-        return np.stack(sols)
+        q2 = np.array([[1.0], [-1.0]]) * np.arccos(c2)  # (2, N): elbow +/-
+        q1 = np.arctan2(p[:, 1], p[:, 0]) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
+        return np.stack([np.angle(np.exp(1j * q1)), q2], -1)  # (2, N, 2), q1 wrapped to (-pi, pi]
 
     def _state_from_q(self, q):
         q = np.atleast_2d(q)

@@ -23,16 +23,7 @@ References
 - Physics-integrated VAE with a known functional in the decoder: N. Takeishi, A. Kalousis,
   "Physics-integrated variational autoencoders for robust and interpretable generative
   modeling", NeurIPS 2021; p^3-VAE: G. Thoreau et al. 2022 (the paper's [thoreau2022physics]).
-
-Paper -> code
-  F of Eq. (5), RK4 rollout of y' = f(y, a)         rk4_step, rk4, TaskModel.step / .rollout
-  physics layer of Eq. (5): key points              TaskModel.forward_kinematics
-  P(z_g) of Eq. (11), Sec. 4.4 step 2               TaskModel.violations, TaskModel.validity
-  R(z_g | s_t) of Eq. (11), Sec. 4.4 step 3         TaskModel.reachability (rollout under the
-                                                    greedy TaskModel.controller)
-  Alg. 1 line 7, physics loss                       constraint_loss, ode_consistency_loss,
-  Sec. 4.3 "Conservation Laws" (energy/smoothness)  energy_loss (TaskModel.energy_terms)
-  Sec. 4.5 task models                              ReacherModel, PusherModel, PickPlaceModel
+The README's table "Equations -> code" names the function of each equation cited here.
 """
 import numpy as np
 import torch
@@ -166,8 +157,7 @@ class TaskModel:
 
     def step(self, y, u):
         """y(t + dt) from y(t) under u held over one control step: RK4 with `substeps` sub-steps."""
-        y = self.to_ode(y)
-        return rk4(self.dynamics, y, u.clamp(-1.0, 1.0), self.dt / self.substeps, self.substeps)
+        return rk4(self.dynamics, self.to_ode(y), u.clamp(-1.0, 1.0), self.dt / self.substeps, self.substeps)
 
     def rollout(self, y, u, k):
         """F of Eq. (5): the state after k control steps from y (k = 0: to_ode(y)). u is a control
@@ -180,13 +170,11 @@ class TaskModel:
 
     # -- geometry and validity -----------------------------------------------------------------
     def forward_kinematics(self, y):
-        """(B, K, 3) world key points in keypoint_names order (what the physics layer of Eq. (5)
-        renders; env.keypoints)."""
+        """(B, K, 3) world key points in keypoint_names order: what the physics layer of Eq. (5) renders."""
         raise NotImplementedError
 
     def violations(self, y):
-        """{name: (B,) >= 0}: smooth versions of env.violations (same names, units, tolerances), the
-        terms of P in Eq. (11)."""
+        """{name: (B,) >= 0}: the terms of P in Eq. (11), env.violations smoothed (same names, units, tol)."""
         raise NotImplementedError
 
     def validity(self, y):
@@ -200,8 +188,7 @@ class TaskModel:
 
     # -- reachability --------------------------------------------------------------------------
     def controller(self, y, y_goal):
-        """Bounded greedy action in [-1, 1]^A that drives y toward y_goal (the task's one scripted
-        controller: R's rollout policy, and the expert of the exploration data via `act`)."""
+        """Bounded greedy action in [-1, 1]^A toward y_goal: R's rollout policy and (via `act`) the expert."""
         raise NotImplementedError
 
     def act(self, state, goal_state):
@@ -270,8 +257,7 @@ class ReacherModel(TaskModel):
         lo, hi = self.c("joint_range", y).T  # (2,), (2,)
         q = y[:, :2]
         w = limit_stop(q, u * (s["max_joint_step"] / self.dt), lo, hi, K_JOINT)  # (B, 2)
-        a1, a12 = q[:, 0], q[:, 0] + q[:, 1]
-        w12 = w[:, 0] + w[:, 1]
+        a1, a12, w12 = q[:, 0], q[:, 0] + q[:, 1], w[:, 0] + w[:, 1]
         tip_dot = torch.stack([-l1 * torch.sin(a1) * w[:, 0] - l2 * torch.sin(a12) * w12,
                                l1 * torch.cos(a1) * w[:, 0] + l2 * torch.cos(a12) * w12], -1)
         return torch.cat([w, tip_dot], -1)  # (B, 4)
@@ -287,11 +273,9 @@ class ReacherModel(TaskModel):
         (lo1, hi1), (lo2, hi2) = self.scene["joint_range"]
         q1, q2, tol = y[:, 0], y[:, 1], self.scene["joint_tol"]
         _, tip = self.fk(y[:, :2])
-        return {
-            "shoulder_range": smooth_hinge(torch.maximum(lo1 - q1, q1 - hi1) - tol),
-            "elbow_range": smooth_hinge(torch.maximum(lo2 - q2, q2 - hi2) - tol),
-            "tip_fk": smooth_hinge(safe_norm(y[:, 2:4] - tip) - self.scene["fingertip_tol"]),
-        }
+        return {"shoulder_range": smooth_hinge(torch.maximum(lo1 - q1, q1 - hi1) - tol),
+                "elbow_range": smooth_hinge(torch.maximum(lo2 - q2, q2 - hi2) - tol),
+                "tip_fk": smooth_hinge(safe_norm(y[:, 2:4] - tip) - self.scene["fingertip_tol"])}
 
     def energy_terms(self, y_t, y_next):
         """joint_speed: |dq| per step is bounded by the servo step max_joint_step (+ SERVO_SLACK)."""
@@ -376,11 +360,9 @@ class PusherModel(TaskModel):
     def violations(self, y):
         s, tol = self.scene, self.scene["contact_tol"]
         gap = safe_norm(y[:, :2] - y[:, 2:4]) - s["hand_radius"] - s["puck_radius"]
-        return {
-            "hand_box": smooth_hinge(box_excess(y[:, :2], *self.hand_box(y)) - s["box_tol"]),
-            "puck_table": smooth_hinge(box_excess(y[:, 2:4], *self.puck_box(y)) - tol),
-            "hand_puck_overlap": smooth_hinge(-gap - tol),
-        }
+        return {"hand_box": smooth_hinge(box_excess(y[:, :2], *self.hand_box(y)) - s["box_tol"]),
+                "puck_table": smooth_hinge(box_excess(y[:, 2:4], *self.puck_box(y)) - tol),
+                "hand_puck_overlap": smooth_hinge(-gap - tol)}
 
     def energy_terms(self, y_t, y_next):
         """hand_speed: per-axis |d hand| <= hand_step (the actuator's bound, + SERVO_SLACK);
@@ -546,13 +528,11 @@ class PickPlaceModel(TaskModel):
         s, tol = self.scene, self.scene["contact_tol"]
         h, hand, grip, cube = s["cube_half"], y[:, :3], y[:, 3], y[:, 4:7]
         lo, hi = s["grip_range"]
-        v = {
-            "hand_box": smooth_hinge(box_excess(hand, *self.hand_box(y)) - s["box_tol"]),
-            "grip_range": smooth_hinge(torch.maximum(lo - grip, grip - hi) - tol),  # pads pressed on a cube
-            "cube_off_table": smooth_hinge(box_excess(cube[:, :2], self.c("table_low", y) + h,
-                                                      self.c("table_high", y) - h) - tol),
-            "cube_below_table": smooth_hinge(s["table_z"] + h - cube[:, 2] - tol),
-        }
+        v = {"hand_box": smooth_hinge(box_excess(hand, *self.hand_box(y)) - s["box_tol"]),
+             "grip_range": smooth_hinge(torch.maximum(lo - grip, grip - hi) - tol),  # pads pressed on a cube
+             "cube_off_table": smooth_hinge(box_excess(cube[:, :2], self.c("table_low", y) + h,
+                                                       self.c("table_high", y) - h) - tol),
+             "cube_below_table": smooth_hinge(s["table_z"] + h - cube[:, 2] - tol)}
         cube_half = torch.full((3,), h, dtype=y.dtype)
         for part, (c, half) in self.parts(y).items():
             v[f"{part}_cube_overlap"] = smooth_hinge(box_overlap(c, half, cube, cube_half) - tol)
@@ -581,8 +561,7 @@ class PickPlaceModel(TaskModel):
         s = self.scene
         h, step = s["cube_half"], s["hand_step"]
         off = self.c("grasp_offset", y) * torch.tensor([0.0, 0.0, 1.0], dtype=y.dtype)
-        hand, grip, cube = y[:, :3], y[:, 3:4], y[:, 4:7]
-        cube_goal = y_goal[:, 4:7]
+        hand, grip, cube, cube_goal = y[:, :3], y[:, 3:4], y[:, 4:7], y_goal[:, 4:7]
         clear_z = s["table_z"] + 2 * h + s["pad_half"][2] + 0.015  # pads clear a cube on the table
         table_goal = cube_goal[:, 2:3] <= envs.cube_rest_z(s)
         _, held, rel = self.grasp(y)

@@ -67,9 +67,8 @@ def as_image_tensor(x) -> torch.Tensor:
 # --- Conv encoder / decoder for 84x84 RGB ----------------------------------------------------
 def _convs(widths, strides):
     """3x3 convs (padding 1), widths[i] -> widths[i + 1] channels at stride strides[i], ReLU between."""
-    layers = []
-    for c_in, c_out, stride in zip(widths[:-1], widths[1:], strides):
-        layers += [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.ReLU()]
+    layers = [m for c_in, c_out, stride in zip(widths[:-1], widths[1:], strides)
+              for m in (nn.Conv2d(c_in, c_out, 3, stride, 1), nn.ReLU())]
     return nn.Sequential(*layers[:-1])
 
 
@@ -116,12 +115,10 @@ class ConvDecoder(nn.Module):
         self.register_buffer("mean_image", torch.full((out_channels, IMAGE_SIZE, IMAGE_SIZE), 0.5))
         self.register_buffer("mean_fitted", torch.tensor(False))
         self.deconv = nn.Sequential(
-            nn.ReLU(),
-            nn.ConvTranspose2d(64, 32, 3, 2, 1), nn.ReLU(),  # (B, 32, 11, 11)
+            nn.ReLU(), nn.ConvTranspose2d(64, 32, 3, 2, 1), nn.ReLU(),  # (B, 32, 11, 11)
             nn.ConvTranspose2d(32, 32, 3, 2, 1), nn.ReLU(),  # (B, 32, 21, 21)
             nn.ConvTranspose2d(32, 16, 4, 2, 1), nn.ReLU(),  # (B, 16, 42, 42)
-            nn.ConvTranspose2d(16, out_channels, 4, 2, 1),   # (B, 3, 84, 84)
-        )
+            nn.ConvTranspose2d(16, out_channels, 4, 2, 1))  # (B, 3, 84, 84)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """Unbounded mean of p(x|z) (no sigmoid: a saturated one has ~zero gradient on the white table)."""
@@ -536,13 +533,8 @@ def unsupervised_elbo(model, x, x_next, action, h=None):
     mu_I, logvar_I = model.encode_I(h)
     mu_E, logvar_E = model.encode_E(h, mu_I)
     z_I, z_E = reparameterize(mu_I, logvar_I), reparameterize(mu_E, logvar_E)
-    params = {n: p.detach() for n, p in model.decoder.named_parameters()}
-    params.update(dict(model.decoder.named_buffers()))
-
-    def decode_sg(*args):
-        return functional_call(model.decoder, params, args)
-
-    decode = decode_sg if model.stop_gradient else model.decoder
+    params = {**{n: p.detach() for n, p in model.decoder.named_parameters()}, **dict(model.decoder.named_buffers())}
+    decode = (lambda *args: functional_call(model.decoder, params, args)) if model.stop_gradient else model.decoder
     log_lik, log_lik_next = _decode_terms(decode, model, x, z_I, z_E, x_next, action)
     kl_I, kl_E = gaussian_kl(mu_I, logvar_I), gaussian_kl(mu_E, logvar_E)
     elbo = log_lik - kl_I - kl_E + model.w_next * log_lik_next
