@@ -1204,9 +1204,6 @@ def test_goal_stats_of_a_vae_only_run_show_what_each_sampler_weighting_does(tmp_
     assert stats["R"]["from_start"] < 0.9 * stats["none"]["from_start"]
     assert stats["PR"]["from_start"] < 0.9 * stats["P"]["from_start"]
     assert stats["top1"]["spread"] <= stats["PR"]["spread"] + 1e-9
-    P, R = np.array([[0.2, 0.9, 0.5], [0.3, 0.1, 0.3]]), np.array([[1.0, 0.5, 0.9], [0.2, 1.0, 0.2]])
-    top1 = pirig.SAMPLER_WEIGHTS["top1"](P, R)  # the best candidate; ties share the draw
-    np.testing.assert_array_equal(top1, [[0, 1, 1], [0, 1, 0]])
 
 
 def test_sir_draw_frequencies_match_P_times_R():
@@ -1297,8 +1294,9 @@ def test_pirig_her_env_goals_come_from_its_own_sampler_pool():
 
 
 def test_sampler_ablations_weight_candidates_by_P_R_or_nothing():
-    P, R = np.array([[0.9, 0.1, 0.5]]), np.array([[0.2, 1.0, 0.4]])
-    expected = {"PR": P * R, "P": P, "R": R, "none": np.ones_like(P)}
+    P, R = np.array([[0.9, 0.1, 0.5], [0.2, 0.9, 0.5]]), np.array([[0.2, 1.0, 0.4], [1.0, 0.5, 0.9]])
+    top1 = [[0, 0, 1], [0, 1, 1]]  # the best candidate of each row; a tie shares the draw
+    expected = {"PR": P * R, "P": P, "R": R, "top1": top1, "none": np.ones_like(P)}
     for name, w in pirig.SAMPLER_WEIGHTS.items():
         np.testing.assert_allclose(w(P, R), expected[name])
 
