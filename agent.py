@@ -20,6 +20,7 @@ References
   noise 0.2 clipped at 0.5, Adam 1e-3 for both nets.
 """
 import copy
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,34 @@ import torch.nn as nn
 def arg(default, help):
     """A dataclass field with its one-line help (metadata["help"], shown by a CLI's --help)."""
     return field(default=default, metadata=dict(help=help))
+
+
+def add_config_args(parser, cls, prefix=""):
+    """One --flag per dataclass field, with the field's help (nested dataclasses: 'name.' prefix)."""
+    for f in dataclasses.fields(cls):
+        name, help_ = f"--{prefix}{f.name.replace('_', '-')}", f.metadata.get("help")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if dataclasses.is_dataclass(default):
+            add_config_args(parser, type(default), prefix=f"{prefix}{f.name}.")
+        elif isinstance(default, bool):
+            parser.add_argument(name, type=lambda s: s.lower() in ("1", "true", "yes"), default=default, help=help_)
+        elif isinstance(default, tuple):
+            parser.add_argument(name, type=type(default[0]), nargs=len(default), default=default, help=help_)
+        else:
+            parser.add_argument(name, type=type(default), default=default, help=help_)
+
+
+def config_from_args(args, cls, prefix=""):
+    """The dataclass cls built from the flags of add_config_args."""
+    kw = {}
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if dataclasses.is_dataclass(default):
+            kw[f.name] = config_from_args(args, type(default), f"{prefix}{f.name}.")
+        else:
+            v = getattr(args, f"{prefix}{f.name}")
+            kw[f.name] = tuple(v) if isinstance(default, tuple) else v
+    return cls(**kw)
 
 
 @dataclass

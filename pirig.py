@@ -40,7 +40,7 @@ import torch.nn as nn
 import envs
 import physics
 import vae
-from agent import TD3, HERBuffer, TD3Config, arg
+from agent import TD3, HERBuffer, TD3Config, add_config_args, arg, config_from_args
 
 METHODS = ("pirig", "rig", "skewfit", "ccrig", "oracle")
 LATENT_METHODS = METHODS[:4]
@@ -863,34 +863,6 @@ def watch(run_dir, n_goals=3, out=None):
     return out
 
 
-def add_config_args(parser, cls, prefix=""):
-    """One --flag per dataclass field, with the field's help (nested dataclasses: 'name.' prefix)."""
-    for f in dataclasses.fields(cls):
-        name, help_ = f"--{prefix}{f.name.replace('_', '-')}", f.metadata.get("help")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if dataclasses.is_dataclass(default):
-            add_config_args(parser, type(default), prefix=f"{prefix}{f.name}.")
-        elif isinstance(default, bool):
-            parser.add_argument(name, type=lambda s: s.lower() in ("1", "true", "yes"), default=default, help=help_)
-        elif isinstance(default, tuple):
-            parser.add_argument(name, type=type(default[0]), nargs=len(default), default=default, help=help_)
-        else:
-            parser.add_argument(name, type=type(default), default=default, help=help_)
-
-
-def config_from_args(args, cls=Config, prefix=""):
-    """The dataclass cls built from the flags of add_config_args."""
-    kw = {}
-    for f in dataclasses.fields(cls):
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if dataclasses.is_dataclass(default):
-            kw[f.name] = config_from_args(args, type(default), f"{prefix}{f.name}.")
-        else:
-            v = getattr(args, f"{prefix}{f.name}")
-            kw[f.name] = tuple(v) if isinstance(default, tuple) else v
-    return cls(**kw)
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1), or --watch a finished run.")
     p.add_argument("--env", default="pusher", choices=envs.ENVS, help="the environment")
@@ -904,7 +876,7 @@ def main(argv=None):
         print(watch(args.watch))
         return
     out = args.out or os.path.join("results", "single", args.env, args.method, f"seed{args.seed}")
-    final = train(args.env, args.method, config_from_args(args), out)
+    final = train(args.env, args.method, config_from_args(args, Config), out)
     print(json.dumps({k: v for k, v in final.items() if k not in ("config", "eval_goals")}, indent=1))
 
 
