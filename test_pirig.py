@@ -916,6 +916,26 @@ def test_each_vae_loss_falls_on_real_frames(pusher_data, kind):
     assert after < 0.9 * before, (kind, before, after)
 
 
+def test_vae_check_flags_a_collapsed_encoder_not_a_fitted_one(pusher_data, monkeypatch):
+    # a head that outputs a constant (all frames -> one code) is collapsed; a fitted beta-VAE is not, and
+    # train_vae records the flag per epoch and trains past the 2 epochs asked until the KL warm-up is done
+    data, _ = pusher_data
+    torch.manual_seed(0)
+    model = vae.BetaVAE(4)
+    vae.fit_mean_image(model, data["image"])
+    with torch.no_grad():
+        model.head.mu.weight.zero_(), model.head.mu.bias.fill_(0.3)
+    check = vae.vae_check(model, data["image"])
+    assert check["collapsed"] and check["std_mu"].max() < 1e-6 and check["spread"].shape == (4,)
+    monkeypatch.setattr(vae, "WARMUP_HOLD", 80)  # a shorter warm-up than the pipeline's, for time
+    monkeypatch.setattr(vae, "WARMUP_STEPS", 20)
+    model = vae.BetaVAE(4)
+    history = vae.train_vae(model, data, epochs=2, batch_size=32, log=None)
+    check = vae.vae_check(model, data["image"])
+    assert history[-1]["steps"] >= 100 and not history[-1]["collapsed"] and not check["collapsed"], history
+    assert check["std_mu"].max() >= 0.05 and np.all(check["mean_sigma"] > 0)
+
+
 def test_skew_log_p_gives_rare_images_lower_density():
     # constructed data: 90% of frames show a bright square top-left, 10% bottom-right
     n = 200

@@ -47,10 +47,14 @@ LOG_2PI = math.log(2.0 * math.pi)
 # values changing by ~0.5) costs ~400 nats, far above the few nats the KL charges per latent: small
 # objects stay in the code.
 SIGMA_X = 0.1
-# beta of Eqs. (3)-(4). rlkit's RIG pusher example uses 10/128 with a Bernoulli likelihood summed over
-# pixels; relative to the KL our sigma = 0.1 Gaussian weighs the pixels ~10x more (a Bernoulli's curvature
-# 1/(p(1-p)) is a Gaussian's with sigma = sqrt(p(1-p)) ~ 0.3), so beta = 1 is roughly their 10/128.
-BETA = 1.0
+# Soft-argmax temperature of the beta-VAE's / CC-VAE's ConvEncoder (scaled=True), see ConvEncoder
+KEYPOINT_TEMP = 20.0
+# beta of Eqs. (3)-(4), beta-VAE and CC-VAE: a pixel's squared error weighs 1/(2 sigma_x^2 beta) = 5 per KL
+# nat. rlkit's RIG pusher (10/128, Bernoulli summed over 48x48x3, curvature 1/(p(1-p))): 0.5/(0.25 beta)
+# = 26 per mid-grey pixel, x (48/84)^2 for an object's pixel count: ~8. Measured on the pusher (5000 frames,
+# 6 epochs): beta = 1 leaves the aggregate posterior 1.7-2.5 wide per dim (prior goals off the data);
+# beta = 10 with train_vae's KL warm-up 0.9-1.3; without warm-up beta = 4 never leaves the mean frame.
+BETA = 10.0
 
 
 def as_image_tensor(x) -> torch.Tensor:
@@ -77,8 +81,12 @@ class ConvEncoder(nn.Module):
     conv giving C maps at 21x21, their spatial soft-argmax (Finn et al. 2016) and a global path. Why the
     soft-argmax: a flatten + linear head memorises the training frames' positions; it reads them off maps."""
 
-    def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32):
+    def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32, scaled: bool = False):
         super().__init__()
+        # scaled (beta-VAE, CC-VAE): input x 1/std of the mean-subtracted frames, maps x KEYPOINT_TEMP; else the
+        # maps are flat (mu varies ~1e-4 over frames) and any beta, even 0, collapses to the mean frame.
+        self.scaled, self.temperature = scaled, (KEYPOINT_TEMP if scaled else 1.0)
+        self.register_buffer("input_gain", torch.tensor(1.0))
         C, n = keypoints, 21
         self.conv = _convs([in_channels, 16, 32, C], strides=[2, 2, 1])  # 84 -> 42 -> 21 -> C maps at 21
         self.glob = nn.Sequential(nn.ReLU(), *_convs([C, 32, 64], strides=[2, 2]), nn.ReLU())  # -> 64 x 6x6
@@ -91,8 +99,8 @@ class ConvEncoder(nn.Module):
         self.feature_dim = self.coord_dim + feature_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.conv(x - self.mean_image)  # only what differs from the mean frame; (B, C, n, n)
-        points = spatial_soft_argmax(h, self.coords)  # (B, 2C)
+        h = self.conv((x - self.mean_image) * self.input_gain)  # what differs from the mean frame; (B, C, n, n)
+        points = spatial_soft_argmax(h * self.temperature, self.coords)  # (B, 2C)
         g = self.glob(h).flatten(1)  # (B, 64, 6, 6) -> (B, 2304)
         # ELU, not ReLU: with ReLU the whole fc layer dies early on these near-constant frames
         return torch.cat([points, F_nn.elu(self.fc(g))], 1)  # (B, coord_dim + feature_dim)
@@ -109,7 +117,7 @@ def spatial_soft_argmax(h, coords):
 class ConvDecoder(nn.Module):
     """Mirror of ConvEncoder with transposed convs: z -> (B, 64, 6, 6) -> ... -> (B, 3, 84, 84)."""
 
-    def __init__(self, in_dim: int, out_channels: int = 3):
+    def __init__(self, in_dim: int, out_channels: int = 3, zero_init: bool = False):
         super().__init__()
         self.fc = nn.Linear(in_dim, 64 * 6 * 6)
         self.register_buffer("mean_image", torch.full((out_channels, IMAGE_SIZE, IMAGE_SIZE), 0.5))
@@ -118,7 +126,10 @@ class ConvDecoder(nn.Module):
             nn.ReLU(), nn.ConvTranspose2d(64, 32, 3, 2, 1), nn.ReLU(),  # (B, 32, 11, 11)
             nn.ConvTranspose2d(32, 32, 3, 2, 1), nn.ReLU(),  # (B, 32, 21, 21)
             nn.ConvTranspose2d(32, 16, 4, 2, 1), nn.ReLU(),  # (B, 16, 42, 42)
-            nn.ConvTranspose2d(16, out_channels, 4, 2, 1))  # (B, 3, 84, 84)
+            nn.ConvTranspose2d(16, out_channels, 4, 2, 1),   # (B, 3, 84, 84)
+        )
+        if zero_init:  # start at the mean frame: a random z -> image map costs ~200 nats the net first undoes
+            nn.init.zeros_(self.deconv[-1].weight), nn.init.zeros_(self.deconv[-1].bias)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """Unbounded mean of p(x|z) (no sigmoid: a saturated one has ~zero gradient on the white table)."""
@@ -145,11 +156,14 @@ def fit_mean_image(model, images, max_frames: int = 2000):
     at beta = 0) sits on the empty table for minutes; relative to the mean frame they are all the signal."""
     n = len(images)
     idx = np.linspace(0, n - 1, min(n, max_frames)).astype(int)
-    mean = as_image_tensor(images[idx]).mean(0)  # (N, 3, 84, 84) -> (3, 84, 84)
+    x = as_image_tensor(images[idx])
+    mean = x.mean(0)  # (N, 3, 84, 84) -> (3, 84, 84)
     for m in model.modules():
         if isinstance(m, (ConvEncoder, ConvDecoder)) and not bool(m.mean_fitted):
             m.mean_image.copy_(mean.repeat(m.mean_image.shape[0] // 3, 1, 1))  # (3 or 6, 84, 84)
             m.mean_fitted.fill_(True)
+            if getattr(m, "scaled", False):
+                m.input_gain.fill_(1.0 / float((x - mean).std().clamp_min(1e-3)))
 
 
 def reparameterize(mu, logvar, generator=None):
@@ -193,6 +207,7 @@ def beta_vae_loss(log_lik, kl, beta: float = BETA):
 
 class ImageVAE(nn.Module):
     """Every model's encode(x) = mean of q(z|x), decode(z) = mean of p(x|z) in [0, 1], prior z ~ N(0, I)."""
+    kl_scale = 1.0  # KL warm-up factor of the beta-VAE / CC-VAE losses, set by train_vae
 
     def encode(self, x, *context):
         return self.encode_dist(x, *context)[0]
@@ -214,9 +229,9 @@ class BetaVAE(ImageVAE):
                  lam: float = 1e4):
         super().__init__()
         self.latent_dim, self.beta, self.sigma_x = latent_dim, beta, sigma_x
-        self.encoder = ConvEncoder(3)
+        self.encoder = ConvEncoder(3, scaled=True)
         self.head = GaussianHead(self.encoder.feature_dim, latent_dim)
-        self.decoder = ConvDecoder(latent_dim)
+        self.decoder = ConvDecoder(latent_dim, zero_init=True)
         # The "labels without physics" ablation: the first |z_I| dims regressed onto the labelled
         # frames' normalised states (L_c of Eq. 10, weight lam as the p3-VAE's), half of each batch labelled
         self.labels = labels is not None
@@ -234,7 +249,7 @@ class BetaVAE(ImageVAE):
         z = reparameterize(mu, logvar)
         log_lik = reconstruction_log_lik(x, self.decode_mean(z), self.sigma_x)
         kl = gaussian_kl(mu, logvar)
-        loss = beta_vae_loss(log_lik, kl, self.beta)
+        loss = beta_vae_loss(log_lik, kl, self.beta * self.kl_scale)
         info = {"log_lik": log_lik.mean().item(), "kl": kl.mean().item()}
         lab = torch.as_tensor(batch["labelled"]).bool() if self.labels else torch.zeros(1, dtype=torch.bool)
         if lab.any():
@@ -259,12 +274,12 @@ class ConditionalVAE(ImageVAE):
         super().__init__()
         self.z_dim, self.context_dim, self.latent_dim = z_dim, context_dim, z_dim + context_dim
         self.beta, self.sigma_x = beta, sigma_x
-        self.encoder = ConvEncoder(6)
+        self.encoder = ConvEncoder(6, scaled=True)
         self.head = GaussianHead(self.encoder.feature_dim, z_dim)
-        self.context_encoder = ConvEncoder(3)
+        self.context_encoder = ConvEncoder(3, scaled=True)
         self.context_head = GaussianHead(self.context_encoder.feature_dim, context_dim)
-        self.decoder = ConvDecoder(self.latent_dim)
-        self.context_decoder = ConvDecoder(context_dim)
+        self.decoder = ConvDecoder(self.latent_dim, zero_init=True)
+        self.context_decoder = ConvDecoder(context_dim, zero_init=True)
 
     def context_dist(self, x0):
         return self.context_head(self.context_encoder(as_image_tensor(x0)))
@@ -294,7 +309,7 @@ class ConditionalVAE(ImageVAE):
         log_lik_x = reconstruction_log_lik(x, self.decoder(torch.cat([z, c], 1)), self.sigma_x)
         log_lik_x0 = reconstruction_log_lik(x0, self.context_decoder(c), self.sigma_x)
         kl_z, kl_c = gaussian_kl(mu_z, logvar_z), gaussian_kl(mu_c, logvar_c)
-        loss = conditional_elbo_loss(log_lik_x, kl_z, log_lik_x0, kl_c, self.beta)
+        loss = conditional_elbo_loss(log_lik_x, kl_z, log_lik_x0, kl_c, self.beta * self.kl_scale)
         terms = {"log_lik": log_lik_x, "log_lik_x0": log_lik_x0, "kl_z": kl_z, "kl_c": kl_c}
         return loss, {"loss": loss.item(), **{k: v.mean().item() for k, v in terms.items()}}
 
@@ -667,30 +682,66 @@ def batch_indices(data, batch_size, rng, labelled_share=None):
             for _ in range(max(1, n // batch_size))]
 
 
+@torch.no_grad()
+def vae_check(model, images, context=None, max_frames: int = 500, collapse_std: float = 0.05):
+    """Posterior of up to max_frames (held-out) frames (context: a ConditionalVAE's x0) -> per dim std_mu (the
+    code's spread over frames), mean_sigma, spread = sqrt(var(mu) + mean(sigma^2)) (the aggregate posterior's
+    std, ~1 if it matches N(0, I)); recon_sq (squared error of decode(mu), summed over pixels); collapsed:
+    max std_mu < collapse_std, all frames encode to ~one point (prior goals, latent distances meaningless)."""
+    was_training, idx = model.training, np.linspace(0, len(images) - 1, min(len(images), max_frames)).astype(int)
+    model.eval()
+    mu, lv, sq = [], [], []
+    for b in np.array_split(idx, max(1, len(idx) // 250)):
+        x = as_image_tensor(images[b])
+        m, v = model.encode_dist(x) if context is None else model.encode_dist(x, context[b])
+        mu.append(m), lv.append(v), sq.append((model.decode(m) - x).pow(2).flatten(1).sum(1))
+    mu, lv = torch.cat(mu), torch.cat(lv)
+    model.train(was_training)
+    std_mu = mu.std(0)
+    return {"std_mu": std_mu.numpy(), "mean_sigma": lv.mul(0.5).exp().mean(0).numpy(),
+            "spread": (mu.var(0) + lv.exp().mean(0)).sqrt().numpy(), "recon_sq": torch.cat(sq).mean().item(),
+            "collapsed": bool(std_mu.max() < collapse_std)}
+
+
+# KL warm-up of a BetaVAE / ConditionalVAE in train_vae: weight 0 for WARMUP_HOLD steps (the encoder leaves
+# the mean frame in ~50-100), then linear to 1 over WARMUP_STEPS; it trains at least their sum of steps
+WARMUP_HOLD, WARMUP_STEPS = 100, 200
+
+
 def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print, seed: int = 0):
-    """Adam on model.loss over prepared data -> history (one dict per epoch, logged with images/s)."""
+    """Adam on model.loss over prepared data -> history (one dict per epoch, logged with images/s).
+    Collapse guard: each row records vae_check's `collapsed` on 500 training frames (logged); a BetaVAE /
+    ConditionalVAE trains on after `epochs` until its KL warm-up is done (WARMUP_HOLD + WARMUP_STEPS)."""
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    history, t_start = [], time.time()
+    history, t_start, steps, epoch = [], time.time(), 0, 0
+    guard = isinstance(model, (BetaVAE, ConditionalVAE))
     model.train()
-    for epoch in range(epochs):
+    while epoch < epochs or (guard and steps < WARMUP_HOLD + WARMUP_STEPS):
         sums, count, t0, n_img = {}, 0, time.time(), 0
         for idx in batch_indices(data, batch_size, rng, getattr(model, "labelled_share", None)):
+            model.kl_scale = min(1.0, max(0, steps - WARMUP_HOLD) / WARMUP_STEPS) if guard else 1.0
             loss, info = model.loss(make_batch(data, idx))
             opt.zero_grad()
             loss.backward()
             opt.step()
             for k, v in info.items():
                 sums[k] = sums.get(k, 0.0) + v
-            count, n_img = count + 1, n_img + len(idx)
+            count, n_img, steps = count + 1, n_img + len(idx), steps + 1
         row = {k: v / max(count, 1) for k, v in sums.items()}
         row.update(epoch=epoch, images_per_s=n_img / max(time.time() - t0, 1e-9),
-                   seconds=time.time() - t_start)
+                   seconds=time.time() - t_start, steps=steps)
+        sub = np.linspace(0, len(data["image"]) - 1, min(500, len(data["image"]))).astype(int)
+        x0 = data["image"][data["x0_index"][sub]] if isinstance(model, ConditionalVAE) else None
+        row["collapsed"] = guard and vae_check(model, data["image"][sub], x0)["collapsed"]
         history.append(row)
+        epoch += 1
         if log is not None:
             terms = " ".join(f"{k} {row[k]:.4g}" for k in sorted(sums))
-            log(f"[{type(model).__name__}] epoch {epoch} | {terms} | {row['images_per_s']:.0f} img/s")
+            log(f"[{type(model).__name__}] epoch {row['epoch']} | {terms} | {row['images_per_s']:.0f} img/s"
+                + (" | ENCODER COLLAPSED (vae_check)" if row["collapsed"] else ""))
+    model.kl_scale = 1.0
     model.eval()
     return history
