@@ -64,11 +64,15 @@ SCENE = {
         goal_names=("hand_x", "hand_y", "puck_x", "puck_y"), goal_index=(0, 1, 2, 3),
         action_dim=2, object_index=(2, 3),  # the puck part of the goal vector
         hand_step=0.02,  # multiworld SawyerPushAndReachXYEnv action_scale = 0.02 m
-        # Hand target = clip(hand + hand_step * a, hand_low, hand_high): the puck-goal box grown by
-        # hand_radius + puck_radius, so the hand can get behind a puck anywhere in it.
-        hand_low=(-0.25, 0.45), hand_high=(0.25, 0.75),
-        table_low=(-0.3, 0.4), table_high=(0.3, 0.8),  # inner wall faces: the puck CENTRE stays r inside
-        puck_goal_low=(-0.2, 0.5), puck_goal_high=(0.2, 0.7),  # 0.4 x 0.2 m: multiworld sawyer_push_nips
+        # multiworld SawyerPushNIPS-v0: hand box x +-0.1, y 0.5-0.7 around the fixed puck start (0, 0.6)
+        # (nominal_state), hand goals x +-0.05, y 0.55-0.65. Walls: the hand box grown by R + puck_radius.
+        hand_low=(-0.1, 0.5), hand_high=(0.1, 0.7), hand_goal_low=(-0.05, 0.55), hand_goal_high=(0.05, 0.65),
+        # Puck goals: y as multiworld, x +-0.13, not +-0.2: a push from the start ends with the hand at
+        # goal - R e in its box (R = hand_radius + puck_radius, e the push direction), |x| <= 0.15 at y 0.6,
+        # 0.14 at y 0.5 / 0.7; less 1 cm. Starts: the hand box shrunk by R (the hand gets behind the puck).
+        puck_goal_low=(-0.13, 0.5), puck_goal_high=(0.13, 0.7), puck_start_low=(-0.05, 0.55),
+        puck_start_high=(0.05, 0.65), table_low=(-0.18, 0.42), table_high=(0.18, 0.78),
+        cam_height=0.6,  # fovy 45: 0.5 m in view; at 0.48 m the judge's render-and-compare test fails
         hand_radius=0.02,  # multiworld: end effector 0.015 m
         puck_radius=0.03,  # multiworld: 0.04 m; smaller here so pushes around it fit the table
         # Sliding friction mu of the puck on the table, a frictionloss mu m g on its x/y slide joints,
@@ -550,7 +554,7 @@ class Pusher(GoalEnv):
   <default><geom contype="0" conaffinity="0" condim="1" solref="{2 * s['sim_timestep']} 1"/></default>
   <worldbody>
     <light directional="true" pos="0 0 1" dir="0 0 -1" diffuse="0.35 0.35 0.35"/>
-    <camera name="cam" pos="{cx} {cy} 0.8" xyaxes="1 0 0 0 1 0" fovy="45"/>
+    <camera name="cam" pos="{cx} {cy} {s['cam_height']}" xyaxes="1 0 0 0 1 0" fovy="45"/>
     <geom name="floor" type="plane" pos="{cx} {cy} -0.001" size="1 1 1" rgba="{_FLOOR}"/>
     <geom name="table" type="box" pos="{cx} {cy} -0.0005" size="{hx} {hy} 0.0005" rgba="{_TABLE}"/>
 {walls}
@@ -573,7 +577,7 @@ class Pusher(GoalEnv):
 </mujoco>"""
 
     def nominal_state(self):
-        return np.array([0.0, 0.55, 0.0, 0.65], dtype=np.float32)  # multiworld sawyer_push_nips fixed_reset
+        return np.array([0.0, 0.5, 0.0, 0.6], dtype=np.float32)  # hand at its box's edge, puck 0.1 m ahead
 
     def _initial_state(self, rng):
         return (self.nominal_state() + rng.uniform(-0.01, 0.01, 4)).astype(np.float32)
@@ -592,22 +596,19 @@ class Pusher(GoalEnv):
                 "puck_table": _box_excess(s[:, 2:4], *self._puck_box(), tol),
                 "hand_puck_overlap": np.maximum(0.0, -gap - tol)}
 
-    def _sample(self, rng, puck_low, puck_high, margin):
+    def _sample(self, rng, hand, puck, margin):
         s = self.scene
         while True:
-            state = np.concatenate([rng.uniform(s["hand_low"], s["hand_high"]),
-                                    rng.uniform(puck_low, puck_high)]).astype(np.float32)
+            state = np.concatenate([rng.uniform(s[hand + "_low"], s[hand + "_high"]),
+                                    rng.uniform(s[puck + "_low"], s[puck + "_high"])]).astype(np.float32)
             if np.linalg.norm(state[:2] - state[2:]) >= s["hand_radius"] + s["puck_radius"] + margin:
                 return state
 
     def sample_state(self, rng):
-        s = self.scene
-        lo, hi = self._puck_box()
-        return self._sample(rng, np.maximum(lo, np.subtract(s["puck_goal_low"], 0.05)),
-                            np.minimum(hi, np.add(s["puck_goal_high"], 0.05)), 0.002)
+        return self._sample(rng, "hand", "puck_start", 0.002)  # the exploration starts
 
     def sample_goal_state(self, rng):
-        return self._sample(rng, self.scene["puck_goal_low"], self.scene["puck_goal_high"], 0.01)
+        return self._sample(rng, "hand_goal", "puck_goal", 0.01)
 
     def _nearest_valid(self, s):
         sc, box = self.scene, self._puck_box()

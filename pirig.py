@@ -77,7 +77,7 @@ class Config:
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate (0: no judge)")
     judge_frames: int = arg(2000, "exploration frames of the validity judge's own (the same at every budget)")
     regressor_epochs: int = arg(8, "passes of the validity judge's state regressor over its frames")
-    oracle_goal: str = arg("object", "the Oracle's goal: the 'object' part of the env goal, or the whole 'state'")
+    oracle_goal: str = arg("state", "the Oracle's goal: the whole 'state' (hand + object) or its 'object' part")
     seed: int = arg(0, "seed of the run; every other seed derives from it (seeds_of)")
     cache_dir: str = arg("", "folder caching the per-(env, seed) data and judge ('' = no cache)")
     td3: TD3Config = dataclasses.field(default_factory=TD3Config, metadata=dict(help="the agent (agent.py)"))
@@ -334,6 +334,12 @@ class PIRIGGoals(GoalSpace):
         if self.cfg.her_env_goals == "sampler":
             self.pool = np.concatenate([self.goals, *([] if self.pool is None else [self.pool])])[:self.POOL]
 
+    def reward(self, achieved_goal, goal):
+        """-||z_I - z_g,I||: a goal is the physical state z_I; z_E (appearance) is no part of it (the
+        frames' mu_E sit ~7 prior std from every N(0, I) candidate's z_E, a gap no action closes)."""
+        I = self.model.dim_I
+        return super().reward(np.asarray(achieved_goal)[..., :I], np.asarray(goal)[..., :I])
+
     def episode_goal(self, k, obs):
         return self.goals[k]
 
@@ -432,9 +438,9 @@ class SkewFitGoals(GoalSpace):
 
 class OracleGoals(GoalSpace):
     """Oracle: true states. Config.oracle_goal picks the part of the true goal it is given and
-    rewarded on (env.compute_reward): "object", env.object_index only (what Table 1 scores), or
-    "state", all of it, s_g = [hand, object] (then it settles in the hand-only optimum on the
-    pusher and pick-and-place); the reacher's goal is its object either way."""
+    rewarded on (env.compute_reward): "state", all of it, s_g = [hand, object], the visual methods'
+    own task (DESIGN.md's -||s - s_g||), or "object", env.object_index only (what Table 1 scores);
+    the reacher's goal is its object either way."""
 
     latent = False
 
