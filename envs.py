@@ -147,6 +147,18 @@ _VISUAL = """
 # Saturated colours, one per moving part, against a plain light table.
 _RED, _BLUE, _GREEN, _YELLOW = "0.9 0.1 0.1 1", "0.1 0.25 0.95 1", "0.1 0.8 0.15 1", "0.95 0.8 0.05 1"
 _TABLE, _FLOOR, _WALL = "0.75 0.75 0.72 1", "0.45 0.45 0.48 1", "0.35 0.35 0.38 1"
+# The moving parts of each scene by colour: pirig.vae_check finds them in real and decoded frames
+PARTS = {"reacher": dict(link1="red", link2="blue", tip="green"), "pusher": dict(puck="red", hand="blue"),
+         "pickplace": dict(cube="red", palm="blue", left_pad="green", right_pad="yellow")}
+
+
+def part_masks(env_name, images):
+    """(N, 84, 84, 3) uint8 frames -> {part: (N, 84, 84) bool}, the pixels of each part's saturated
+    colour (table, walls, floor and the reacher's base are grey)."""
+    R, G, B = np.moveaxis(np.asarray(images).astype(np.int32), -1, 0)
+    hue = dict(red=(R > 90) & (R > 1.6 * np.maximum(G, B)), green=(G > 90) & (G > 1.6 * np.maximum(R, B)),
+               blue=(B > 90) & (B > 1.6 * np.maximum(R, G)), yellow=(np.minimum(R, G) > 120) & (B < 0.5 * G))
+    return {part: hue[colour] for part, colour in PARTS[env_name].items()}
 
 
 def _f(v):

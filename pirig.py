@@ -183,6 +183,37 @@ def fit_vae(method, env, data, cfg, log=print):
     return model.eval(), fit["history"]
 
 
+@torch.no_grad()
+def vae_check(space, env, cfg, n=500):
+    """Are the method's prior goals goals? On n frames of an exploration no VAE trains on (the judge's
+    calibration seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part
+    (envs.part_masks), the share of real frames and of decoded prior samples z ~ p(z) showing it (>= 4
+    px), and the median distance (px) of its centroid in a frame from that in the frame's reconstruction
+    (84 px where the reconstruction lacks it)."""
+    frames = envs.collect(env, n, np.random.default_rng(seeds_of(cfg).judge_calib), physics.PHYSICS[env.name].act, log=None)
+    x, model = frames["image"], space.model
+    x0 = (x[np.maximum.accumulate(np.where(frames["episode_start"], np.arange(n), 0))],) if isinstance(space, CCRIGGoals) else ()
+    out = vae.vae_check(model, x, *x0)
+    prior = model.sample_prior(*(x0 or (n,)), generator=torch.Generator().manual_seed(cfg.seed))
+    as_u8 = lambda t: (t.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy()  # noqa: E731
+    masks = [envs.part_masks(env.name, im) for im in (x, as_u8(model.decode(model.encode(x, *x0))), as_u8(model.decode(prior)))]
+    parts = {}
+    for part in envs.PARTS[env.name]:
+        (c_real, seen), (c_rec, shown), (_, imagined) = [centroids(m[part]) for m in masks]
+        err = np.where(shown[seen], np.linalg.norm(c_real[seen] - c_rec[seen], axis=1), 84.0)
+        parts[part] = dict(real=float(seen.mean()), prior=float(imagined.mean()),
+                           recon_px=float(np.median(err)) if seen.any() else float("nan"))
+    return {**{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in out.items()}, "parts": parts}
+
+
+def centroids(mask):
+    """(N, H, W) bool -> centroid (u, v) in px (N, 2) and whether the part shows (>= 4 px) (N,)."""
+    count = mask.sum((1, 2))
+    u = (mask.sum(1) * np.arange(mask.shape[2])).sum(1) / np.maximum(count, 1)
+    v = (mask.sum(2) * np.arange(mask.shape[1])).sum(1) / np.maximum(count, 1)
+    return np.stack([u, v], 1), count >= 4
+
+
 def vae_options(cfg):
     """The keyword arguments of vae.build_vae that a Config sets (latent size and the ablations)."""
     return dict(dim_E=cfg.dim_E, physics_weights=(cfg.w_constraint, cfg.w_ode, cfg.w_energy),
@@ -765,7 +796,13 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     validity = dict(goal_validity_rate=None, regressor_error=None)
     if space.latent and cfg.validity_goals:
         validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
+    check = vae_check(space, env, cfg) if space.latent else None
+    if check:
+        log(f"[{tag}] VAE check{' ENCODER COLLAPSED' * check['collapsed']} | spread per dim " + " ".join(
+            f"{s:.2f}" for s in check["spread"]) + " | part: real / prior share, recon error (px) | " + " | ".join(
+            f"{p} {c['real']:.2f} / {c['prior']:.2f}, {c['recon_px']:.1f}" for p, c in check["parts"].items()))
     final = dict(env=env_name, method=method, seed=cfg.seed, **(history[-1] if history else {}), **validity,
+                 vae_check=check,
                  vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
                  eval_goals=eval_goals[0].tolist(), config=dataclasses.asdict(cfg))
     final["wall_s"] = round(time.time() - t_start, 1)

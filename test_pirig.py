@@ -324,10 +324,10 @@ def test_object_index_selects_what_the_object_distance_measures(all_envs, name):
         assert np.isclose(info["hand_distance"], np.linalg.norm(obs["achieved_goal"][h] - obs["desired_goal"][h]))
 
 
-def test_object_oracle_is_given_and_rewarded_on_the_object_part_only():
+def test_oracle_is_given_the_whole_goal_or_the_object_part_only():
     env, rng = envs.make("pusher"), np.random.default_rng(0)
-    obj = pirig.OracleGoals(env, None, pirig.Config(), rng, None)
-    whole = pirig.OracleGoals(env, None, pirig.Config(oracle_goal="state"), rng, None)
+    obj = pirig.OracleGoals(env, None, pirig.Config(oracle_goal="object"), rng, None)
+    whole = pirig.OracleGoals(env, None, pirig.Config(), rng, None)  # the default: hand + puck
     assert list(obj.gi) == [2, 3] and list(whole.gi) == [0, 1, 2, 3]  # the puck of [hand, puck]
     obs, _ = env.reset(seed=0)
     ag, g = obs["achieved_goal"], obs["desired_goal"]
@@ -1291,7 +1291,7 @@ def test_physics_filter_raises_valid_share_of_prior_samples():
     assert filtered > raw + 0.15, (raw, filtered)
 
 
-def test_pirig_her_env_goals_come_from_its_own_sampler_pool():
+def test_pirig_her_env_goals_come_from_its_own_sampler_pool_and_its_reward_reads_z_I():
     env = envs.make("pusher")
     data = envs.collect(env, 200, np.random.default_rng(0), physics.PHYSICS[env.name].act, log=None)
     model = vae.build_vae("pirig", "pusher", env.camera_matrix(), data["state"])
@@ -1310,6 +1310,12 @@ def test_pirig_her_env_goals_come_from_its_own_sampler_pool():
     for bad in (dict(sampler="PQ"), dict(her_env_goals="replay")):
         with pytest.raises(ValueError, match="must be one of"):
             pirig.PIRIGGoals(env, model, dataclasses.replace(cfg, **bad), np.random.default_rng(0), None)
+    # the reward compares z_I (the physical state, the first dim_I dims) alone: z_E is appearance
+    z, g = np.random.default_rng(2).standard_normal((2, 5, model.latent_dim))
+    I = len(physics.PHYSICS["pusher"].z_index)
+    np.testing.assert_allclose(space.reward(z, g), -np.sqrt(((z[:, :I] - g[:, :I]) ** 2).sum(1)), rtol=1e-6)
+    g[:, I:] += 5.0
+    np.testing.assert_allclose(space.reward(z, g), -np.sqrt(((z[:, :I] - g[:, :I]) ** 2).sum(1)), rtol=1e-6)
     env.close()
 
 

@@ -687,7 +687,8 @@ def vae_check(model, images, context=None, max_frames: int = 500, collapse_std: 
     """Posterior of up to max_frames (held-out) frames (context: a ConditionalVAE's x0) -> per dim std_mu (the
     code's spread over frames), mean_sigma, spread = sqrt(var(mu) + mean(sigma^2)) (the aggregate posterior's
     std, ~1 if it matches N(0, I)); recon_sq (squared error of decode(mu), summed over pixels); collapsed:
-    max std_mu < collapse_std, all frames encode to ~one point (prior goals, latent distances meaningless)."""
+    max std_mu < collapse_std, all frames encode to ~one point (prior goals, latent distances meaningless);
+    active: the dims whose means spread >= 0.3 over the frames."""
     was_training, idx = model.training, np.linspace(0, len(images) - 1, min(len(images), max_frames)).astype(int)
     model.eval()
     mu, lv, sq = [], [], []
@@ -700,7 +701,7 @@ def vae_check(model, images, context=None, max_frames: int = 500, collapse_std: 
     std_mu = mu.std(0)
     return {"std_mu": std_mu.numpy(), "mean_sigma": lv.mul(0.5).exp().mean(0).numpy(),
             "spread": (mu.var(0) + lv.exp().mean(0)).sqrt().numpy(), "recon_sq": torch.cat(sq).mean().item(),
-            "collapsed": bool(std_mu.max() < collapse_std)}
+            "collapsed": bool(std_mu.max() < collapse_std), "active": int((std_mu >= 0.3).sum())}
 
 
 # KL warm-up of a BetaVAE / ConditionalVAE in train_vae: weight 0 for WARMUP_HOLD steps (the encoder leaves
@@ -710,19 +711,19 @@ WARMUP_HOLD, WARMUP_STEPS = 100, 200
 
 def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print, seed: int = 0):
     """Adam on model.loss over prepared data -> history (one dict per epoch, logged with images/s).
-    Collapse guard: each row records vae_check's `collapsed` on 500 training frames (logged); a BetaVAE /
-    ConditionalVAE trains on after `epochs` until its KL warm-up is done (WARMUP_HOLD + WARMUP_STEPS)."""
+    A BetaVAE / ConditionalVAE trains on after `epochs` until its KL warm-up is done (WARMUP_HOLD +
+    WARMUP_STEPS steps); the last row records vae_check's `collapsed` on 500 training frames (logged)."""
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     history, t_start, steps, epoch = [], time.time(), 0, 0
-    guard = isinstance(model, (BetaVAE, ConditionalVAE))
+    warm_up = isinstance(model, (BetaVAE, ConditionalVAE))
     model.train()
-    while epoch < epochs or (guard and steps < WARMUP_HOLD + WARMUP_STEPS):
+    while epoch < epochs or (warm_up and steps < WARMUP_HOLD + WARMUP_STEPS):
         sums, count, t0, n_img = {}, 0, time.time(), 0
         for idx in batch_indices(data, batch_size, rng, getattr(model, "labelled_share", None)):
-            model.kl_scale = min(1.0, max(0, steps - WARMUP_HOLD) / WARMUP_STEPS) if guard else 1.0
+            model.kl_scale = min(1.0, max(0, steps - WARMUP_HOLD) / WARMUP_STEPS) if warm_up else 1.0
             loss, info = model.loss(make_batch(data, idx))
             opt.zero_grad()
             loss.backward()
@@ -733,15 +734,17 @@ def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, 
         row = {k: v / max(count, 1) for k, v in sums.items()}
         row.update(epoch=epoch, images_per_s=n_img / max(time.time() - t0, 1e-9),
                    seconds=time.time() - t_start, steps=steps)
-        sub = np.linspace(0, len(data["image"]) - 1, min(500, len(data["image"]))).astype(int)
-        x0 = data["image"][data["x0_index"][sub]] if isinstance(model, ConditionalVAE) else None
-        row["collapsed"] = guard and vae_check(model, data["image"][sub], x0)["collapsed"]
         history.append(row)
         epoch += 1
         if log is not None:
             terms = " ".join(f"{k} {row[k]:.4g}" for k in sorted(sums))
-            log(f"[{type(model).__name__}] epoch {row['epoch']} | {terms} | {row['images_per_s']:.0f} img/s"
-                + (" | ENCODER COLLAPSED (vae_check)" if row["collapsed"] else ""))
+            log(f"[{type(model).__name__}] epoch {row['epoch']} | {terms} | {row['images_per_s']:.0f} img/s")
+    sub = np.linspace(0, len(data["image"]) - 1, min(500, len(data["image"]))).astype(int)
+    x0 = (data["image"][data["x0_index"][sub]],) if isinstance(model, ConditionalVAE) else ()
+    if history:  # (vae_epochs = 0 trains nothing)
+        history[-1]["collapsed"] = vae_check(model, data["image"][sub], *x0)["collapsed"]
+    if log is not None and history and history[-1]["collapsed"]:
+        log(f"[{type(model).__name__}] ENCODER COLLAPSED: every frame encodes to about one code (vae_check)")
     model.kl_scale = 1.0
     model.eval()
     return history
