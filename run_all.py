@@ -329,6 +329,23 @@ def validity_lines(res, env_name):
     return lines + [""]
 
 
+def vae_check_lines(res, env_name):
+    """The VAE check of every latent method (pirig.vae_check), over seeds: are its prior goals goals?"""
+    lines = [f"| {ENV_LABEL[env_name]} method | collapsed | spread per latent dim (min-max) | part: real / prior "
+             "share shown, reconstruction error (px) |", "|---|---|---|---|"]
+    for (e, method), runs in sorted(res.items()):
+        checks = [f["vae_check"] for f, _ in runs if f.get("vae_check")]
+        if e != env_name or not checks:
+            continue
+        spread = np.concatenate([c["spread"] for c in checks])
+        parts = ", ".join(f"{p} {np.mean([c['parts'][p]['real'] for c in checks]):.2f} / "
+                          f"{np.mean([c['parts'][p]['prior'] for c in checks]):.2f}, "
+                          f"{np.mean([c['parts'][p]['recon_px'] for c in checks]):.1f}" for p in checks[0]["parts"])
+        lines.append(f"| {METHOD_LABEL.get(method, method)} | {sum(c['collapsed'] for c in checks)} of {len(checks)} | "
+                     f"{spread.min():.2f}-{spread.max():.2f} | {parts} |")
+    return lines + [""]
+
+
 def ablation_lines(res, env_name):
     """One row per PI-RIG ablation: its means and its difference from full PI-RIG paired by seed."""
     full = {f["seed"]: f for f, _ in res.get((env_name, "pirig"), [])}
@@ -374,6 +391,11 @@ def report(out):
               "real frames of each env and seed). The reconstruction column is each method's ceiling.", ""]
     for env_name in env_names:
         lines += validity_lines(res, env_name)
+    lines += ["## VAE check: are the prior goals goals?", "", "On 500 frames no VAE trained on: the aggregate "
+              "posterior's spread per latent dim (1 if it matches N(0, I)), how often each moving part shows in real "
+              "frames and in decoded prior samples, and how far (median px) its reconstruction sits from it.", ""]
+    for env_name in env_names:
+        lines += vae_check_lines(res, env_name)
     lines += ["Imagined-goal grids (first finished seed; each goal beside the judge's render; green = accepted):", ""]
     for (env_name, method), runs in sorted(res.items()):
         if method != "oracle":
