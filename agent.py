@@ -5,8 +5,7 @@ with TD3's clipped double-Q target standing in for the max over a'. The actor an
 [observation, goal], true states (Oracle) or VAE latents (RIG, Skew-Fit, CC-RIG, PI-RIG); the caller
 passes the reward function and the "env" goal sampler to the buffer, so this module does not know
 which method it serves. Top to bottom: config, networks and `Normalizer`, the TD3 math, `TD3`,
-`HERBuffer`. Two traps are flagged where they happen: time-limit truncation is not a terminal
-(`done` is the true terminal only, so a cut episode bootstraps), and target actions are clipped.
+`HERBuffer`.
 
 References
 - TD3: S. Fujimoto, H. van Hoof, D. Meger, "Addressing Function Approximation Error in
@@ -14,10 +13,8 @@ References
 - HER: M. Andrychowicz et al., "Hindsight Experience Replay", NeurIPS 2017 (future strategy,
   running observation normalisation with clipping at 5 sigma).
 - RIG: A. Nair, V. Pong et al., "Visual Reinforcement Learning with Imagined Goals", NeurIPS 2018; its
-  code (rlkit, `examples/rig/pusher/rig.py` and `oracle.py`) is the source of the relabel fractions
-  0.1 rollout / 0.5 env / 0.4 future, batch 128, 4 updates per env step, [400, 300] networks, 4000
-  random steps; rlkit's `TD3Trainer` defaults give gamma 0.99, tau 0.005, policy delay 2, target
-  noise 0.2 clipped at 0.5, Adam 1e-3 for both nets.
+  code (rlkit: `examples/rig/pusher/rig.py`, `oracle.py`, `TD3Trainer`) is the source of the values
+  that TD3Config's help marks "rlkit".
 """
 import copy
 import dataclasses
@@ -268,25 +265,18 @@ class TD3:
     def state_dict(self):
         return {**{n: getattr(self, n).state_dict() for n in self.PARTS}, "n_updates": self.n_updates}
 
-    def load_state_dict(self, state):
-        for n in self.PARTS:
-            getattr(self, n).load_state_dict(state[n])
-        self.n_updates = state["n_updates"]
-
 
 # --------------------------------------------------------------------------- HER buffer
 class HERBuffer:
     """Replay of whole episodes with hindsight goal relabelling (HER; rlkit's RIG buffer).
 
     A sampled transition (s_t, a_t, s_{t+1}) gets its goal from one of three sources, with
-    probabilities `fractions` = (rollout, env, future): rollout, the episode's own goal at step t;
-    env, a fresh goal from `env_goal_sampler(n, rng)` (Oracle: env goals; latent methods: VAE prior
-    samples or their own sampler); future, the achieved goal of a uniformly drawn later step t' in
-    [t+1, T] of the same episode (t' = t+1 is s_{t+1}, t' = T the final observation). Without a
-    sampler the env share is dropped and the other two renormalised, e.g. (0.1, 0.5, 0.4) ->
-    (0.2, 0, 0.8), HER's future strategy with k = 4. The reward is ALWAYS recomputed,
-    reward_fn(achieved_goal_{t+1}, goal), as the caller's compute_reward would; `done` is the
-    stored true terminal of step t.
+    probabilities `fractions` = (rollout, env, future): the episode's own goal at step t; a fresh
+    goal from `env_goal_sampler(n, rng)` (the method's goal distribution); or the achieved goal of a
+    uniformly drawn later step t' in [t+1, T] of the same episode. Without a sampler the env share is
+    dropped and the other two renormalised, e.g. (0.1, 0.5, 0.4) -> (0.2, 0, 0.8), HER's future
+    strategy with k = 4. The reward is ALWAYS recomputed, reward_fn(achieved_goal_{t+1}, goal);
+    `done` is the stored true terminal of step t.
     Capacity is in transitions, stored as (capacity // horizon) episode slots used as a ring.
     With `image_shape`, one uint8 image per observation is kept (Skew-Fit): `images[e, t]` is the
     frame encoded as `obs[e, t]`; `frame_index()` lists the stored (e, t), `relabel_all` re-encodes."""

@@ -1,12 +1,11 @@
 """Visual goal-conditioned MuJoCo environments for PI-RIG: reacher, pusher, pickplace.
 
-The paper's three tasks (Visual Reacher, Visual Pusher, Visual Pick-and-Place) as MuJoCo scenes
-written as MJCF strings, each with one fixed camera rendered off-screen by `mujoco.Renderer` to
-84x84 uint8 images, behind a Gymnasium-style goal-env API (`make`, reset, step, compute_reward);
-with the exact validity of a state (`violations`, `is_valid`: the judge of whether imagined goals
-are physically valid), the world->pixel `camera_matrix` (for the p3-VAE's fixed physics layer)
-and the exploration data (`collect`, driven partly by physics.py's scripted controller, passed in
-so that this module needs no torch). Every scene constant is typed once, in `SCENE`.
+The paper's three tasks (Visual Reacher, Visual Pusher, Visual Pick-and-Place) as MJCF scenes,
+each with one fixed camera rendered off-screen by `mujoco.Renderer` to 84x84 uint8 images, behind a
+Gymnasium-style goal-env API (`make`, reset, step, compute_reward); with the exact validity of a
+state (`violations`, `is_valid`), the world->pixel `camera_matrix` (the p3-VAE's physics layer) and
+the exploration data (`collect`, partly driven by physics.py's scripted controller, passed in so that
+this module needs no torch). Every scene constant is typed once, in `SCENE`.
 
 Control (all envs): each control step (dt = 0.04 s) sets the servo targets from the CURRENT state,
 target = clip(position + a * step, box) (reacher: joint angles; pusher: hand xy; pickplace: hand
@@ -54,8 +53,7 @@ SCENE = {
         max_joint_step=0.15,  # rad per control step at |a| = 1 (joint target = clip(q + a * step))
         base_xy=(0.0, 0.0), arm_z=0.02, fingertip_radius=0.015, link_radius=0.012,  # arm_z: arm plane height
         fingertip_tol=0.005, joint_tol=0.002,  # validity: |tip - FK(q)| (m), joint past its soft limit (rad)
-        # Servos (all envs): position actuators, kp = m w^2, kv = 2 m w (critically damped, m the
-        # effective inertia), target fixed over the control step; w * dt = 8 (6 for 150 rad/s).
+        # Servo natural frequency w (rad/s; see GoalEnv._tune_servos): w * dt = 8 (6 for 150 rad/s)
         servo_omega=200.0, success_threshold=0.02,
     ),
     "pusher": dict(
@@ -187,11 +185,10 @@ def _walls(s, name, half_z, attrs):
 
 # Base class ---------------------------------------------------------------------------------------
 class GoalEnv:
-    """Gymnasium-style goal env on one MuJoCo scene, rendered off-screen to 84x84 uint8 by one
-    mujoco.Renderer of the fixed camera "cam" (created on the first frame, freed by close()).
-    Subclasses define the scene (`_xml`: MJCF, every number from SCENE), the servo box
-    (`_servo_limits`), validity, goals, key points and, where qpos is not simply the state, the
-    state <-> qpos maps."""
+    """Gymnasium-style goal env on one MuJoCo scene, rendered to 84x84 uint8 by one mujoco.Renderer
+    of the fixed camera "cam" (created on the first frame, freed by close()). Subclasses define the
+    scene (`_xml`: MJCF, every number from SCENE), the servo box (`_servo_limits`), validity, goals,
+    key points and, where qpos is not simply the state, the state <-> qpos maps."""
 
     name = None
 
@@ -281,9 +278,8 @@ class GoalEnv:
         return K @ np.hstack([R.T, -(R.T @ c)[:, None]])  # (3, 3) @ (3, 4)
 
     # -- state ---------------------------------------------------------------------------------
-    # The first action_dim state entries are the servo-driven coordinates (reacher: the joint
-    # angles; pusher: hand xy; pickplace: hand xyz and the opening). By default qpos is the state
-    # (pusher) or its first entries (reacher: the angles; the tip follows from them).
+    # The first action_dim state entries are the servo-driven coordinates (module docstring). By
+    # default qpos is the state (pusher) or its first entries (reacher: the angles; the tip follows).
     def _coords(self, q):
         """qpos (or qvel) as state entries, float64 (the reacher's: its first two, the angles)."""
         return q
@@ -321,8 +317,7 @@ class GoalEnv:
 
     # -- episode -------------------------------------------------------------------------------
     def reset(self, seed=None, goal=None, render=True, explore=False):
-        """Nominal reset (multiworld's fixed reset plus a little noise), or with explore=True from collect's
-        exploration start (a share pirig.Config.explore_starts of training episodes); evaluation is nominal."""
+        """Nominal reset (multiworld's fixed one plus a little noise), or explore=True: collect's exploration start."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.set_state(_exploration_start(self, self.rng) if explore else self._initial_state(self.rng))
@@ -331,8 +326,7 @@ class GoalEnv:
         return self._observe(render)
 
     def _advance(self, a):
-        """One control step: servo targets = actuated coordinates + a * step, clipped to their box
-        (position control from the current state), then frame_skip sim steps."""
+        """One control step: servo targets = clip(coordinates + a * step, box), then frame_skip sim steps."""
         d, (lo, hi, step) = self.data, self._servo_box
         d.ctrl[:] = np.minimum(np.maximum(self._coords(d.qpos)[:self.action_dim] + a * step, lo), hi)
         mujoco.mj_step(self.model, d, nstep=self.frame_skip)
@@ -844,9 +838,8 @@ def collect(env, n, rng, expert, reset_every=100, log=print):
     (sticky uniform actions), half follow the scripted `expert(state, goal_state) -> action`
     (physics.TaskModel.act) toward random goals with Gaussian noise (pickplace: with random gripper
     flips, which drop a carried cube). It drives env's own simulator, so call env.reset() before
-    running episodes afterwards. Returns numpy arrays: image, next_image (n, 84, 84, 3) uint8;
-    state, next_state, velocity, next_velocity (n, S) float32; action (n, A) float32;
-    episode_start (n,) bool."""
+    running episodes afterwards. Returns numpy arrays: image, next_image (n, 84, 84, 3) uint8; state,
+    next_state, velocity, next_velocity (n, S) and action (n, A) float32; episode_start (n,) bool."""
     S, A, H = env.state_dim, env.action_dim, IMAGE_SIZE
     spec = {"image": ((H, H, 3), np.uint8), "state": ((S,), np.float32), "velocity": ((S,), np.float32)}
     data = {p + k: np.empty((n, *shape), dt) for k, (shape, dt) in spec.items() for p in ("", "next_")}

@@ -1,17 +1,13 @@
 """Physics models of PI-RIG's tasks: classical RK4 and one smooth ODE per task.
 
-Implements the physics side of the paper's enhanced p^3-VAE (Sections 4.2, 4.4-4.5):
-the functional F of Eq. (5) (an RK4 rollout of the task ODE y' = f(y, a)), the key points
-the non-trainable physics layer renders, the physics validity P(z_g) and reachability
-R(z_g | s_t) of Eq. (11) / the four sampling steps of Section 4.4, the physics loss of
-Algorithm 1, line 7 (constraint violations + ODE consistency + the energy bounds of Sec. 4.3 on
-real consecutive frames; vae.physics_loss weighs them), and one scripted controller per task
-(R's rollout policy, and the expert of the exploration data).
-
-Every scene constant (dt, action scales, radii, table height, link lengths, limits) is read
-from `envs.SCENE`; none is retyped here. Smoothing: contact and limit switches use sigmoids /
-softplus with a stated sharpness, so that every right-hand side is C^1 and the losses have
-gradients through contact onsets and limits.
+Implements the physics side of the paper's enhanced p^3-VAE (Sections 4.2, 4.4-4.5): the
+functional F of Eq. (5) (an RK4 rollout of the task ODE y' = f(y, a)), the key points the
+non-trainable physics layer renders, the validity P(z_g) and reachability R(z_g | s_t) of Eq. (11)
+(Sec. 4.4's sampling steps), the physics loss terms of Algorithm 1, line 7 (constraint violations,
+ODE consistency, the energy bounds of Sec. 4.3; vae.physics_loss weighs them), and one scripted
+controller per task (R's rollout policy and the exploration expert). Every scene constant is read
+from `envs.SCENE`. Contact and limit switches are sigmoids / softplus of stated sharpness, so every
+right-hand side is C^1 and the losses have gradients through contact onsets and limits.
 
 References
 - The paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
@@ -65,10 +61,9 @@ BETA_V = 500.0  # s/m: softplus sharpness for "only an approaching contact pushe
 BETA_STOP = 1000.0  # s/m (s/rad): sp(v) - sp(-v) split of a velocity at a limit (drift log2/BETA_STOP)
 SUBSTEPS = 8  # RK4 steps per control step dt (h = 5 ms at dt = 0.04 s); the reacher uses 16
 HINGE_EPS = 1e-3  # m (or rad): width of the C^1 hinge used by the violations
-# Validity weights P = exp(-sum w v): 200 per metre, so a violation term v of 1 cm gives
-# P = e^-2 = 0.14, 3.5 mm gives P = 0.5, 1 mm gives P = 0.82 (v is the env's excess beyond its
-# tolerance, minus HINGE_EPS / 2). Joint angles: 200/m times the reach in m/rad (shoulder L1 + L2,
-# elbow L2), so a joint-limit excess weighs like the fingertip displacement it causes.
+# Validity weights of P = exp(-sum w v): 200 per metre, so a violation v of 1 cm gives P = 0.14,
+# 3.5 mm 0.5, 1 mm 0.82; a joint angle's is 200/m times the reach in m/rad (shoulder L1 + L2, elbow
+# L2), so a joint-limit excess weighs like the fingertip displacement it causes.
 W_LENGTH = 200.0
 SERVO_SLACK = 1.05  # servos settle up to a residual (<= 2% extra travel): energy bounds allow 5% more
 
@@ -199,11 +194,10 @@ class TaskModel:
             return self.controller(self.to_ode(y), self.to_ode(g))[0].numpy().astype(np.float64)
 
     def reachability(self, y_goal, y_now, horizon=None):
-        """R(z_g | s_t) of Eq. (11) / Sec. 4.4 step 3, in [0, 1]: rolls the task model out from y_now
-        for `horizon` control steps (default: the episode length) under the greedy controller and
-        scores the final distance d over the goal components by exp(-d^2 / sigma^2), sigma = 2 x the
-        env's success threshold. A sampling score, not a loss: computed without gradients.
-        y_goal (B, D); y_now (B, D), or (D,) / (1, D) for one current state against B candidate goals."""
+        """R(z_g | s_t) of Eq. (11) / Sec. 4.4 step 3, in [0, 1]: the task model rolled out from y_now
+        for `horizon` control steps (default: the episode length) under the greedy controller, its
+        final distance d over the goal components scored exp(-d^2 / sigma_reach^2); no gradients (a
+        sampling score). y_goal (B, D); y_now (B, D), or (D,) / (1, D) against B candidate goals."""
         horizon = self.horizon if horizon is None else horizon
         with torch.no_grad():
             y_goal, y = self.to_ode(y_goal), self.to_ode(y_now.reshape(-1, y_now.shape[-1]))
@@ -318,11 +312,9 @@ class PusherModel(TaskModel):
     puck' = limit_stop(puck, c(pen) [sp(v_h . n) + K_PEN hinge(pen)] n, wall box), with
     n = (puck - hand) / |puck - hand|, pen = r_hand + r_puck - |puck - hand| and the contact gate
     c = sigmoid(K_PUSH pen); hand' = v_h - c sp((v_h - puck') . n) n (a puck pinned at a wall
-    stops the hand). Quasi-static (Mason 1986): the hand-puck contact is frictionless
-    in the env (condim 1), so the puck takes the hand's velocity component along the normal;
-    friction and damping dominate (the env's puck stops within one control step), so no momentum
-    is carried and momentum conservation is NOT a loss here. The energy/smoothness term instead
-    bounds the work: the puck can only move as far as the hand that pushes it (energy_terms)."""
+    stops the hand). Quasi-static (Mason 1986): the hand-puck contact is frictionless (env: condim 1),
+    so the puck takes the hand's normal velocity; friction and damping stop it within a control step,
+    so no momentum is carried (see energy_loss)."""
 
     name = "pusher"
     keypoint_names = ("hand", "puck")
@@ -623,10 +615,9 @@ def constraint_loss(model, y):
 
 def energy_loss(model, y_t, y_next):
     """Energy / smoothness term of Sec. 4.3 ("Conservation Laws") on consecutive states: mean of
-    W_LENGTH x the task's energy_terms (actuator-bounded displacement per step; the puck moves only
-    as far as the hand pushing it, friction dominating; the cube rises only when held). Joint
-    speeds in rad are weighted by W_LENGTH x the arm's reach. Momentum is not conserved in these
-    friction-dominated scenes, so it is not a loss."""
+    W_LENGTH (joint speeds in rad: x the arm's reach) x the task's energy_terms. Momentum is not
+    conserved in these friction-dominated scenes (the puck moves only as far as the hand pushing it,
+    the cube rises only when held), so it is not a loss; actuator-bounded displacement is."""
     terms = model.energy_terms(model.to_ode(y_t), model.to_ode(y_next))
     scale = W_LENGTH * (sum(model.scene["link_lengths"]) if model.name == "reacher" else 1.0)
     return scale * sum(terms.values()).mean()

@@ -16,7 +16,7 @@ goals are drawn, and the reward.
   skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -1; its
            exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
-  oracle   true states, the object part of the true goal, reward -||object - object_g||.
+  oracle   true states; goal and reward -||s - s_g|| on the true goal or its object part (oracle_goal).
 
 Metrics at the last step of each evaluation episode: object and hand distance, VAE distance
 ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
@@ -234,12 +234,8 @@ def sir_draw(weights, rng):
 
 @torch.no_grad()
 def pirig_scores(model, z, z_now, horizon):
-    """P(z_g) and R(z_g | s_t) of Eq. (11) for candidates z (B, N, D) from current latents z_now (B, D).
-
-    Both are read through the decoder's f_I^theta: the candidate's physical state y_g and the
-    current state y_now = f_I^theta(mu_I(x_t)); P = exp(-sum w v(y_g)) from the task model's named
-    constraint violations, R from an RK4 rollout of the task model over the episode horizon.
-    """
+    """P(z_g) and R(z_g | s_t) of Eq. (11) for candidates z (B, N, D) from current latents z_now (B, D),
+    both of physical states read through the decoder's f_I^theta (y_now = f_I^theta(mu_I(x_t)))."""
     B, N, D = z.shape
     phys = model.physics
     y_goal = phys.to_ode(model.physical_state(z.reshape(B * N, D)))  # (B, N, D) -> (B*N, ode_dim)
@@ -469,9 +465,8 @@ class SkewFitGoals(GoalSpace):
 
 class OracleGoals(GoalSpace):
     """Oracle: true states. Config.oracle_goal picks the part of the true goal it is given and
-    rewarded on (env.compute_reward): "state", all of it, s_g = [hand, object], the visual methods'
-    own task (DESIGN.md's -||s - s_g||), or "object", env.object_index only (what Table 1 scores);
-    the reacher's goal is its object either way."""
+    rewarded on (env.compute_reward): "state", s_g = [hand, object], the visual methods' own task, or
+    "object", env.object_index only (what Table 1 scores); the reacher's goal is its object either way."""
 
     latent = False
 
@@ -519,17 +514,15 @@ def image_distance(x, x_goal):
     return float(np.linalg.norm((x.astype(np.float32) - x_goal.astype(np.float32)).ravel() / 255.0))
 
 
-def eval_episode(env, space, agent, goal, x_goal, seed, frames=None):
+def eval_episode(env, space, agent, goal, x_goal, seed):
     """One deterministic episode toward `goal` (goal image x_goal) -> (last obs, its info, the
-    agent's last observation, its goal, the first obs); frames, if a list, collects the images."""
+    agent's last observation, its goal, the first obs)."""
     obs, info = first = env.reset(seed=seed, goal=goal)
     x0 = obs["image"]  # the episode's first frame: CC-RIG's context (ignored by the others)
     z_g, o = space.eval_goal(obs, x_goal, x0), space.observe(obs, x0)
     for _ in range(env.max_episode_steps):
         obs, _, terminated, truncated, info = env.step(agent.act(o, z_g))
         o = space.observe(obs, x0)  # obs = next_obs
-        if frames is not None:
-            frames.append(obs["image"])
         if terminated or truncated:
             break
     return obs, info, o, z_g, first[0]
@@ -768,8 +761,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         t_epoch, steps0 = time.time(), t_env
         n_episodes = -(-(epoch * cfg.steps_per_epoch - t_env) // H)
         seeds_ep = rng.integers(2 ** 31, size=n_episodes)
-        # Training episodes start from an exploration start (hand next to the object, ...) with
-        # probability explore_starts, else from the nominal reset; every evaluation is nominal.
+        # A share explore_starts of training episodes starts from an exploration start; evaluations never do
         explore = rng.random(n_episodes) < cfg.explore_starts
         space.begin_epoch(seeds_ep, explore)
         for k, seed in enumerate(seeds_ep):
@@ -869,9 +861,9 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
     return out
 
 
-# --- Looking at a trained policy, and the command line (plumbing) -----------------------------
+# --- Reloading a finished run, and the command line (plumbing) -------------------------------
 def load_run(run_dir):
-    """Rebuild (env, cfg, goal space, agent) of a finished run from its plain files."""
+    """Rebuild (env, cfg, goal space) of a finished run from its plain files (run_all --goal-stats)."""
     with open(os.path.join(run_dir, "final.json")) as f:
         final = json.load(f)
     c = final["config"]
@@ -884,40 +876,17 @@ def load_run(run_dir):
         model = vae.build_vae(method, env.name, env.camera_matrix(), stub, **vae_options(cfg))
         model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
         model.eval()  # evaluation mode for the encoder
-    space = GOAL_SPACES[method](env, model, cfg, np.random.default_rng(0), None)
-    agent = TD3(space.obs_dim, space.goal_dim, env.action_dim, cfg.td3)
-    agent.load_state_dict(torch.load(os.path.join(run_dir, "agent.pt"), weights_only=True))
-    return env, cfg, space, agent
-
-
-def watch(run_dir, n_goals=3, out=None):
-    """GIF of the trained policy on the first evaluation goals, each frame beside its goal image."""
-    from PIL import Image  # Pillow comes with matplotlib
-    env, cfg, space, agent = load_run(run_dir)
-    goals, goal_images = evaluation_goals(env, cfg)
-    clips = []
-    for i in range(min(n_goals, len(goals))):
-        frames = []
-        eval_episode(env, space, agent, goals[i], goal_images[i], seeds_of(cfg).eval_reset + i, frames)
-        clips += [Image.fromarray(np.concatenate([f, goal_images[i]], 1)) for f in frames]  # (84, 168, 3)
-    out = out or os.path.join(run_dir, "watch.gif")
-    clips[0].save(out, save_all=True, append_images=clips[1:], duration=100, loop=0)  # 10 frames/s
-    env.close()
-    return out
+    return env, cfg, GOAL_SPACES[method](env, model, cfg, np.random.default_rng(0), None)
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1), or --watch a finished run.")
+    p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1).")
     p.add_argument("--env", default="pusher", choices=envs.ENVS, help="the environment")
     p.add_argument("--method", default="pirig", choices=METHODS, help="the method")
     p.add_argument("--out", default="", help="run folder for progress.csv, final.json, checkpoints "
                    "(default: results/single/ENV/METHOD/seedN; an existing run there is overwritten)")
-    p.add_argument("--watch", metavar="RUN_DIR", help="write RUN_DIR/watch.gif of a finished run and exit")
     add_config_args(p, Config)
     args = p.parse_args(argv)
-    if args.watch:
-        print(watch(args.watch))
-        return
     out = args.out or os.path.join("results", "single", args.env, args.method, f"seed{args.seed}")
     final = train(args.env, args.method, config_from_args(args, Config), out)
     print(json.dumps({k: v for k, v in final.items() if k not in ("config", "eval_goals")}, indent=1))

@@ -9,13 +9,11 @@
     python run_all.py --goal-stats RUN_DIR    # PI-RIG's goals under each sampler weighting (coursework)
 
 Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt,
-imagined_goals.png, reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the exploration
-data and the goal-validity judge of one (env, seed), which every method of that seed shares.
-A run with final.json is finished and skipped on rerun; every file is written atomically, so an
-interrupted run_all restarts the unfinished runs cleanly. OUT/report.md holds Table 1 (mean and
-95% CI over seeds, beside the paper's numbers and a "not moved" reference), the goal validity rates
-with the judges' acceptance rates, the ablations with their paired differences, and the figures.
-This module contains no algorithm code: it calls pirig.train.
+imagined_goals.png, reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the data and the
+validity judge every method of that (env, seed) shares. A run with final.json is skipped on rerun;
+files are written atomically, so an interrupted run_all restarts the unfinished runs cleanly.
+OUT/report.md holds Table 1 (mean and 95% CI over seeds), the goal validity rates, the ablations
+and the figures. This module contains no algorithm code: it calls pirig.train.
 """
 import argparse
 import csv
@@ -98,10 +96,6 @@ def run_dir(out, env_name, method, seed):
     return os.path.join(out, env_name, method, f"seed{seed}")
 
 
-def is_done(out, run):
-    return os.path.exists(os.path.join(run_dir(out, *run), "final.json"))
-
-
 def plan(env_names, methods, seeds):
     """Every (env, method, seed) run, in a fixed order (shards depend on it)."""
     return [(e, m, s) for s in seeds for e in env_names for m in methods]
@@ -127,7 +121,6 @@ def shard(runs, i, n):
 def _worker(job):
     """Run one job in a worker process; its log goes to the console and to the run's log.txt."""
     kind, run, budget, out, epochs = job
-    import torch
     torch.set_num_threads(1)
     env_name, name, seed = run
     cfg = budget_config(budget, seed, out, env_name, epochs)
@@ -149,7 +142,7 @@ def _worker(job):
 
 def execute(runs, budget, out, workers, epochs=None):
     """Prepare the shared data of each (env, seed), then every unfinished run, on `workers` processes."""
-    todo = [r for r in runs if not is_done(out, r)]
+    todo = [r for r in runs if not os.path.exists(os.path.join(run_dir(out, *r), "final.json"))]
     skipped = len(runs) - len(todo)
     if skipped:
         print(f"skipping {skipped} finished run(s)")
@@ -434,7 +427,7 @@ def goal_stats(run_dir, n_candidates=None, horizon=None, n_starts=100):
     and scores -> {sampler: dict(valid, from_start, spread)}: the share of goals whose physical state
     f_I^theta(z_I) is valid (env.is_valid), the object's mean distance from where it starts and the
     spread of its goal positions (mean std per axis), in metres."""
-    env, cfg, space, _ = pirig.load_run(run_dir)
+    env, cfg, space = pirig.load_run(run_dir)
     if not isinstance(space, pirig.PIRIGGoals):
         raise ValueError(f"goal statistics read the p3-VAE's physical state: {run_dir} is not a pirig run")
     model, obj, N = space.model, env._goal_index[env.object_index], n_candidates or cfg.n_candidates
