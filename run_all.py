@@ -370,10 +370,6 @@ def report(out):
     env_names = [e for e in envs.ENVS if any(k[0] == e for k in res)]
     for env_name in env_names:
         lines += table1(res, env_name) if any(k[0] == env_name and k[1] in pirig.METHODS for k in res) else []
-        oracle_goals = {f.get("config", {}).get("oracle_goal", "state") for f, _ in res.get((env_name, "oracle"), [])}
-        if "object" in oracle_goals and env_name != "reacher":
-            lines += ["The Oracle is given the object part of the goal only (`oracle_goal = \"object\"`): "
-                      "its hand distance is not something it was asked to reach.", ""]
         curve = f"curves_{env_name}.png"
         plot_curves(res, env_name, os.path.join(out, curve))
         lines += [f"![learning curves {env_name}]({curve})", ""]

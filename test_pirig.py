@@ -1457,7 +1457,7 @@ def test_run_all_writes_report_and_skips_finished_runs(tmp_path, tiny_budget, ca
         assert os.path.exists(os.path.join(out, f)), f
     report = open(os.path.join(out, "report.md")).read()
     assert "| RIG | 1 |" in report and "| Oracle | 1 |" in report
-    assert "The Oracle is given the object part of the goal only" in report
+    assert "## VAE check" in report and "| RIG | 0 of 1 | " in report  # the collapse guard's column
     assert "0.144" in report  # the paper's RIG pusher object distance beside ours
     stamp = os.path.getmtime(os.path.join(out, "pusher", "rig", "seed0", "final.json"))
     capsys.readouterr()
