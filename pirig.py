@@ -190,13 +190,16 @@ def vae_check(space, env, cfg, n=500):
     (envs.part_masks), the share of real frames and of decoded prior samples z ~ p(z) showing it (>= 4
     px), and the median distance (px) of its centroid in a frame from that in the frame's reconstruction
     (84 px where the reconstruction lacks it)."""
-    frames = envs.collect(env, n, np.random.default_rng(seeds_of(cfg).judge_calib), physics.PHYSICS[env.name].act, log=None)
+    act = physics.PHYSICS[env.name].act
+    frames = envs.collect(env, n, np.random.default_rng(seeds_of(cfg).judge_calib), act, log=None)
     x, model = frames["image"], space.model
-    x0 = (x[np.maximum.accumulate(np.where(frames["episode_start"], np.arange(n), 0))],) if isinstance(space, CCRIGGoals) else ()
+    first = np.maximum.accumulate(np.where(frames["episode_start"], np.arange(n), 0))  # each frame's x_0
+    x0 = (x[first],) if isinstance(space, CCRIGGoals) else ()  # CC-RIG's context
     out = vae.vae_check(model, x, *x0)
-    prior = model.sample_prior(*(x0 or (n,)), generator=torch.Generator().manual_seed(cfg.seed))
+    prior = model.sample_prior(*(x0 or (n,)), generator=torch.Generator().manual_seed(cfg.seed))  # CC: [z, c(x_0)]
     as_u8 = lambda t: (t.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy()  # noqa: E731
-    masks = [envs.part_masks(env.name, im) for im in (x, as_u8(model.decode(model.encode(x, *x0))), as_u8(model.decode(prior)))]
+    recon = as_u8(model.decode(model.encode(x, *x0)))
+    masks = [envs.part_masks(env.name, im) for im in (x, recon, as_u8(model.decode(prior)))]
     parts = {}
     for part in envs.PARTS[env.name]:
         (c_real, seen), (c_rec, shown), (_, imagined) = [centroids(m[part]) for m in masks]

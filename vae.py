@@ -51,9 +51,9 @@ SIGMA_X = 0.1
 KEYPOINT_TEMP = 20.0
 # beta of Eqs. (3)-(4), beta-VAE and CC-VAE: a pixel's squared error weighs 1/(2 sigma_x^2 beta) = 5 per KL
 # nat. rlkit's RIG pusher (10/128, Bernoulli summed over 48x48x3, curvature 1/(p(1-p))): 0.5/(0.25 beta)
-# = 26 per mid-grey pixel, x (48/84)^2 for an object's pixel count: ~8. Measured on the pusher (5000 frames,
-# 6 epochs): beta = 1 leaves the aggregate posterior 1.7-2.5 wide per dim (prior goals off the data);
-# beta = 10 with train_vae's KL warm-up 0.9-1.3; without warm-up beta = 4 never leaves the mean frame.
+# = 26 per mid-grey pixel, x (48/84)^2 for an object's pixel count: ~8. Measured on the pusher (4500 frames,
+# 6 epochs): beta = 3 leaves the aggregate posterior 0.8-2.4 wide per dim (prior goals off the data), beta = 10
+# with train_vae's KL warm-up 0.6-1.8; without the warm-up beta = 4 never left the mean frame.
 BETA = 10.0
 
 
