@@ -11,7 +11,8 @@ goals are drawn, and the reward.
 
   pirig    p3-VAE (Eqs. 5-10) + Eq. (11) by Sec. 4.4's four steps: N candidates z ~ p(z);
            P = validity of f_I^theta(z_I) under the task physics; R = reachability of that state
-           from the current one (RK4 rollout); draw ONE candidate with probability ~ P * R.
+           from the current one (RK4 rollout); draw ONE candidate with probability ~ P * R;
+           reward -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
   rig      beta-VAE, goals z_g ~ N(0, I), reward -||z - z_g|| (Nair et al. 2018; Eq. 4).
   skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -1; its
            exploration goals are such frames (Pong et al. 2020).
@@ -22,7 +23,7 @@ Metrics at the last step of each evaluation episode: object and hand distance, V
 ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
 success; beyond the paper, the share of episodes that moved the object, the "not moved" reference,
 and the goal validity rate of the imagined goals: the share a valid simulator state explains, by
-render-and-compare (`render_compare`). Config's sampler, her_env_goals, w_*, stop_gradient and
+render-and-compare (`render_compare`), and the VAE check (`vae_check`). Config's sampler, her_env_goals, w_*, stop_gradient and
 rig_labels switch PI-RIG's parts off one at a time (the ablations of run_all.py).
 """
 import argparse
