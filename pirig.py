@@ -185,7 +185,7 @@ def fit_vae(method, env, data, cfg, log=print):
 
 
 @torch.no_grad()
-def vae_check(space, env, cfg, n=500):
+def vae_check(space, env, cfg, n=500, log=print):
     """Are the method's prior goals goals? On n frames of an exploration no VAE trains on (the judge's
     calibration seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part
     (envs.part_masks), the share of real frames and of decoded prior samples z ~ p(z) showing it (>= 4
@@ -207,6 +207,9 @@ def vae_check(space, env, cfg, n=500):
         err = np.where(shown[seen], np.linalg.norm(c_real[seen] - c_rec[seen], axis=1), 84.0)
         parts[part] = dict(real=float(seen.mean()), prior=float(imagined.mean()),
                            recon_px=float(np.median(err)) if seen.any() else float("nan"))
+    log(f"VAE check{' ENCODER COLLAPSED' * out['collapsed']} | spread per dim " + " ".join(f"{s:.2f}" for s in
+        out["spread"]) + " | part: real / prior share, recon error (px) | " + " | ".join(
+        f"{p} {c['real']:.2f} / {c['prior']:.2f}, {c['recon_px']:.1f}" for p, c in parts.items()))
     return {**{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in out.items()}, "parts": parts}
 
 
@@ -792,11 +795,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     validity = dict(goal_validity_rate=None, regressor_error=None)
     if space.latent and cfg.validity_goals:
         validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
-    check = vae_check(space, env, cfg) if space.latent else None
-    if check:
-        log(f"[{tag}] VAE check{' ENCODER COLLAPSED' * check['collapsed']} | spread per dim " + " ".join(
-            f"{s:.2f}" for s in check["spread"]) + " | part: real / prior share, recon error (px) | " + " | ".join(
-            f"{p} {c['real']:.2f} / {c['prior']:.2f}, {c['recon_px']:.1f}" for p, c in check["parts"].items()))
+    check = vae_check(space, env, cfg, log=lambda s: log(f"[{tag}] {s}")) if space.latent else None
     final = dict(env=env_name, method=method, seed=cfg.seed, **(history[-1] if history else {}), **validity,
                  vae_check=check,
                  vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
