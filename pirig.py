@@ -194,8 +194,7 @@ def vae_check(space, env, cfg, n=500, log=print):
     act = physics.PHYSICS[env.name].act
     frames = envs.collect(env, n, np.random.default_rng(seeds_of(cfg).judge_calib), act, log=None)
     x, model = frames["image"], space.model
-    first = np.maximum.accumulate(np.where(frames["episode_start"], np.arange(n), 0))  # each frame's x_0
-    x0 = (x[first],) if isinstance(space, CCRIGGoals) else ()  # CC-RIG's context
+    x0 = (x[vae.prepare_data(frames)["x0_index"]],) if isinstance(space, CCRIGGoals) else ()  # CC-RIG's context
     out = vae.vae_check(model, x, *x0)
     prior = model.sample_prior(*(x0 or (n,)), generator=torch.Generator().manual_seed(cfg.seed))  # CC: [z, c(x_0)]
     as_u8 = lambda t: (t.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy()  # noqa: E731
