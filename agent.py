@@ -72,7 +72,6 @@ class TD3Config:
     policy_delay: int = arg(2, "critic updates per actor and target update (TD3)")
     target_noise: float = arg(0.2, "std of the target policy smoothing noise (TD3)")
     noise_clip: float = arg(0.5, "the smoothing noise is clipped to +-noise_clip (TD3)")
-    normalize: bool = arg(True, "running mean/std normalisation of obs and goal, clipped (HER)")
     norm_clip: float = arg(100.0, "normalised inputs are clipped to +-norm_clip (HER: 5, see Normalizer)")
     batch_size: int = arg(256, "transitions per gradient step (rlkit RIG: 128)")
     updates_per_step: float = arg(1.0, "gradient steps per env step (rlkit RIG: 4)")
@@ -90,17 +89,6 @@ def mlp(sizes, out_act=None):
     return nn.Sequential(*layers[:-1], *([] if out_act is None else [out_act]))  # no ReLU after the output
 
 
-class Actor(nn.Module):
-    """Deterministic policy pi(x) in [-1, 1]^A, x = [obs, goal]."""
-
-    def __init__(self, in_dim, action_dim, hidden):
-        super().__init__()
-        self.net = mlp((in_dim, *hidden, action_dim), nn.Tanh())
-
-    def forward(self, x):
-        return self.net(x)  # (B, X) -> (B, A)
-
-
 class Critic(nn.Module):
     """Q(x, a) for x = [obs, goal]; returns (B,)."""
 
@@ -114,14 +102,14 @@ class Critic(nn.Module):
 
 class Normalizer(nn.Module):
     """Running mean/std of a vector input; x -> clip((x - mean) / std, +-clip), as HER's o_norm / g_norm
-    (std floored at eps = 1e-2); `enabled=False` makes it the identity. TD3.update feeds it every training
+    (std floored at eps = 1e-2). TD3.update feeds it every training
     batch (the relabelled distribution); `act` uses the same statistics. HER clips at 5 std, we at 100:
     with a fixed nominal reset an object coordinate's std is first only the reset noise (pusher puck:
     ~6 mm), so a 5-std clip would hide from the critic every push beyond ~3 cm until many are stored."""
 
-    def __init__(self, dim, clip=100.0, eps=1e-2, enabled=True):
+    def __init__(self, dim, clip=100.0, eps=1e-2):
         super().__init__()
-        self.clip, self.eps, self.enabled = clip, eps, enabled
+        self.clip, self.eps = clip, eps
         self.register_buffer("count", torch.zeros((), dtype=torch.float64))
         self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
         self.register_buffer("m2", torch.zeros(dim, dtype=torch.float64))
@@ -129,8 +117,6 @@ class Normalizer(nn.Module):
     @torch.no_grad()
     def update(self, x):
         """Merge the batch moments of x (B, dim) into the running ones (Chan et al.'s formula)."""
-        if not self.enabled:
-            return
         x = x.detach().to(torch.float64)
         n_b, mean_b = x.shape[0], x.mean(0)
         m2_b = ((x - mean_b) ** 2).sum(0)
@@ -141,7 +127,7 @@ class Normalizer(nn.Module):
         self.count.copy_(n)
 
     def forward(self, x):
-        if not self.enabled or self.count < 2:
+        if self.count < 2:
             return x
         std = (self.m2 / self.count).sqrt().clamp_min(self.eps)
         return ((x - self.mean.to(x.dtype)) / std.to(x.dtype)).clamp(-self.clip, self.clip)
@@ -202,12 +188,11 @@ class TD3:
         self.obs_dim, self.goal_dim, self.action_dim = obs_dim, goal_dim, action_dim
         self.rng = np.random.default_rng(seed)  # exploration noise only
         in_dim = obs_dim + goal_dim
-        self.pi = Actor(in_dim, action_dim, cfg.hidden)
+        self.pi = mlp((in_dim, *cfg.hidden, action_dim), nn.Tanh())  # deterministic policy pi(x) in [-1, 1]^A
         self.q1, self.q2 = (Critic(in_dim, action_dim, cfg.hidden) for _ in range(2))
         self.pi_targ, self.q1_targ, self.q2_targ = (copy.deepcopy(m).requires_grad_(False)
                                                     for m in (self.pi, self.q1, self.q2))
-        self.obs_norm = Normalizer(obs_dim, cfg.norm_clip, enabled=cfg.normalize)
-        self.goal_norm = Normalizer(goal_dim, cfg.norm_clip, enabled=cfg.normalize)
+        self.obs_norm, self.goal_norm = Normalizer(obs_dim, cfg.norm_clip), Normalizer(goal_dim, cfg.norm_clip)
         # fused Adam: the same update rule in one kernel per step (faster on a CPU)
         self.pi_opt = torch.optim.Adam(self.pi.parameters(), lr=cfg.lr_actor, fused=True)
         self.q_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr_critic, fused=True)
@@ -312,10 +297,9 @@ class HERBuffer:
         if obs.shape != (T + 1, self.obs_dim) or achieved_goal.shape != (T + 1, self.goal_dim):
             raise ValueError(f"obs/achieved_goal must be ({T + 1}, {self.obs_dim}) / ({T + 1}, "
                              f"{self.goal_dim}), got {obs.shape} / {achieved_goal.shape}")
-        if self.images is None and images is not None:
-            raise ValueError("images given, but the buffer was built without image_shape")
-        if self.images is not None and (images is None or np.shape(images) != (T + 1, *self.images.shape[2:])):
-            raise ValueError(f"images must be {(T + 1, *self.images.shape[2:])} uint8")
+        want = None if self.images is None else (T + 1, *self.images.shape[2:])
+        if (images is None) != (want is None) or images is not None and np.shape(images) != want:
+            raise ValueError(f"images must be {want} uint8 (None: the buffer was built without image_shape)")
         goal = np.broadcast_to(np.asarray(goal, np.float32), (T, self.goal_dim))  # (G,) or (T, G) -> (T, G)
         e = self.n_episodes % self.n_slots  # checked first: a rejected episode overwrites nothing
         self.obs[e, :T + 1], self.achieved_goal[e, :T + 1] = obs, achieved_goal

@@ -29,8 +29,7 @@ import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-# Mesa's software rasteriser (llvmpipe): draw 84x84 frames in the calling thread; its worker
-# threads only add synchronisation at this size and compete with the other processes.
+# Mesa's software rasteriser (llvmpipe): 84x84 frames in the calling thread (its workers only add sync)
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before mujoco is imported)

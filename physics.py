@@ -155,12 +155,11 @@ class TaskModel:
         return rk4(self.dynamics, self.to_ode(y), u.clamp(-1.0, 1.0), self.dt / self.substeps, self.substeps)
 
     def rollout(self, y, u, k):
-        """F of Eq. (5): the state after k control steps from y (k = 0: to_ode(y)). u is a control
-        held over all steps (B, A), one control per step (k, B, A), or a closed-loop policy: a
-        callable u(y) -> (B, A) applied to the state at each step."""
+        """F of Eq. (5): the state after k control steps from y (k = 0: to_ode(y)) under a control held
+        over all steps (B, A), or a closed-loop policy: a callable u(y) -> (B, A) applied at each step."""
         y = self.to_ode(y)
-        for i in range(k):
-            y = self.step(y, u(y) if callable(u) else u[i] if u.dim() == 3 else u)
+        for _ in range(k):
+            y = self.step(y, u(y) if callable(u) else u)
         return y
 
     # -- geometry and validity -----------------------------------------------------------------

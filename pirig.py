@@ -22,9 +22,10 @@ goals are drawn, and the reward.
 Metrics at the last step of each evaluation episode: object and hand distance, VAE distance
 ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
 success; beyond the paper, the share of episodes that moved the object, the "not moved" reference,
-and the goal validity rate of the imagined goals: the share a valid simulator state explains, by
-render-and-compare (`render_compare`), and the VAE check (`vae_check`). Config's sampler, her_env_goals, w_*, stop_gradient and
-rig_labels switch PI-RIG's parts off one at a time (the ablations of run_all.py).
+the goal validity rate of the imagined goals (the share a valid simulator state explains, by
+render-and-compare: `render_compare`) and the VAE check (`vae_check`). Config's sampler,
+her_env_goals, w_*, stop_gradient and rig_labels switch PI-RIG's parts off one at a time (the
+ablations of run_all.py).
 """
 import argparse
 import csv
@@ -53,7 +54,9 @@ class Config:
     evaluation); every field is a flag of `python pirig.py`."""
     n_collect: int = arg(10_000, "frames of exploration data for VAE training (RIG: 10k)")
     labelled_fraction: float = arg(0.1, "share of frames keeping their simulator state z_I* (Eq. 8)")
-    vae_epochs: int = arg(12, "passes of the VAE over the collected frames")
+    vae_epochs: int = arg(12, "passes of PI-RIG's p3-VAE over the collected frames")
+    beta_vae_epochs: int = arg(48, "passes of the beta-VAE / CC-VAE (RIG, Skew-Fit, CC-RIG): on 10k pusher frames "
+                               "their prior samples show the hand from ~24 on")
     vae_batch: int = arg(64, "VAE minibatch")
     dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims")
     epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch; 0: the VAE and its pictures only")
@@ -171,12 +174,15 @@ def fit_vae(method, env, data, cfg, log=print):
     """Fig. 1 stage 2: the method's image model trained on the exploration frames -> (model, history);
     cached per (env, seed) under what decides it, so an ablation of the sampler reuses PI-RIG's."""
     model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], **vae_options(cfg))
-    decides = [env.name, method, cfg.n_collect, cfg.labelled_fraction, cfg.vae_epochs, cfg.vae_batch, *vae_options(cfg).values()]
+    epochs = cfg.vae_epochs if method == "pirig" else cfg.beta_vae_epochs
+    # Skew-Fit's VAE starts as RIG's (the same beta-VAE, seed and frames): one fit serves both
+    decides = [env.name, "rig" if method == "skewfit" else method, cfg.n_collect, cfg.labelled_fraction, epochs,
+               cfg.vae_batch, *vae_options(cfg).values()]
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, "vae_" + "_".join(map(str, decides)).replace(" ", "") + ".pt")
 
     def make():
         vae_data = vae.prepare_data(data, cfg.labelled_fraction, seed=cfg.seed)
-        return dict(model=model.state_dict(), history=vae.train_vae(model, vae_data, cfg.vae_epochs, cfg.vae_batch,
+        return dict(model=model.state_dict(), history=vae.train_vae(model, vae_data, epochs, cfg.vae_batch,
                                                                     seed=cfg.seed, log=log))
 
     fit = cached(path, make, lambda p: torch.load(p, weights_only=True), save_torch_atomic)
@@ -796,10 +802,9 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
     check = vae_check(space, env, cfg, log=lambda s: log(f"[{tag}] {s}")) if space.latent else None
     final = dict(env=env_name, method=method, seed=cfg.seed, **(history[-1] if history else {}), **validity,
-                 vae_check=check,
-                 vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
+                 vae_check=check, vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
                  eval_goals=eval_goals[0].tolist(), config=dataclasses.asdict(cfg))
-    final["wall_s"] = round(time.time() - t_start, 1)
+    final["wall_s"] = round(time.time() - t_start, 1)  # (history's last row has one too)
     if out_dir:
         if model is not None:
             save_torch_atomic(model.state_dict(), os.path.join(out_dir, "vae.pt"))
@@ -863,24 +868,7 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
     return out
 
 
-# --- Reloading a finished run, and the command line (plumbing) -------------------------------
-def load_run(run_dir):
-    """Rebuild (env, cfg, goal space) of a finished run from its plain files (run_all --goal-stats)."""
-    with open(os.path.join(run_dir, "final.json")) as f:
-        final = json.load(f)
-    c = final["config"]
-    td3 = {f.name: c["td3"][f.name] for f in dataclasses.fields(TD3Config) if f.name in c["td3"]}
-    cfg = Config(**{**{f.name: c[f.name] for f in dataclasses.fields(Config) if f.name in c},
-                    "td3": TD3Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in td3.items()})})
-    env, method, model = envs.make(final["env"]), final["method"], None
-    if method != "oracle":
-        stub = np.zeros((2, env.state_dim), np.float32)  # mean/std are overwritten by the checkpoint
-        model = vae.build_vae(method, env.name, env.camera_matrix(), stub, **vae_options(cfg))
-        model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
-        model.eval()  # evaluation mode for the encoder
-    return env, cfg, GOAL_SPACES[method](env, model, cfg, np.random.default_rng(0), None)
-
-
+# --- The command line (plumbing) ---------------------------------------------------------------
 def main(argv=None):
     p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1).")
     p.add_argument("--env", default="pusher", choices=envs.ENVS, help="the environment")

@@ -6,7 +6,6 @@
     python run_all.py --ablations --budget medium --envs reacher pusher  # PI-RIG's parts switched off
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
-    python run_all.py --goal-stats RUN_DIR    # PI-RIG's goals under each sampler weighting (coursework)
 
 Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt,
 imagined_goals.png, reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the data and the
@@ -53,13 +52,13 @@ ENV_LABEL = {"pusher": "Pusher", "reacher": "Reacher", "pickplace": "Pick-and-Pl
 BUDGETS = {
     # every stage once, in minutes: the VAEs are ~half the CPU time, Skew-Fit's retrain (scoring
     # + re-encoding) most of the rest of its run, so 2 VAE epochs and one retrain (after epoch 2)
-    "quick": dict(n_collect=1000, vae_epochs=2, epochs=3, steps_per_epoch=250, eval_goals=5,
+    "quick": dict(n_collect=1000, vae_epochs=2, beta_vae_epochs=2, epochs=3, steps_per_epoch=250, eval_goals=5,
                   validity_goals=200, skew_retrain_every=2, skew_retrain_steps=20,
                   skew_pool=200, n_candidates=50, td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
-    # an hour-scale comparison (3 envs x 5 methods x 3 seeds in ~1.3 h on 2 workers)
-    "medium": dict(n_collect=5000, vae_epochs=6, epochs=10),
+    # an hour-scale comparison (3 envs x 5 methods x 3 seeds on 2 workers)
+    "medium": dict(n_collect=5000, vae_epochs=6, beta_vae_epochs=24, epochs=10),
     # pirig.Config's defaults, with 80 RL epochs (80k env steps: the Oracle has converged on all
-    # three envs by then) and 8 VAE epochs, so that 3 seeds fit in about 8 h on 2 workers
+    # three envs by then) and 8 p3-VAE epochs (the beta-VAE's 48 are its default)
     "default": dict(epochs=80, vae_epochs=8),
 }
 
@@ -102,13 +101,10 @@ def plan(env_names, methods, seeds):
 
 
 def parse_shard(text):
-    """'i/n' with 0 <= i < n -> (i, n); anything else raises ValueError."""
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise ValueError(f"--shard takes i/n with 0 <= i < n (e.g. 0/4), got {text!r}") from None
+    """'i/n' with 0 <= i < n -> (i, n) (the type of --shard)."""
+    i, n = map(int, text.split("/")) if text.count("/") == 1 and text.replace("/", "").isdigit() else (0, 0)
     if not 0 <= i < n:
-        raise ValueError(f"--shard takes i/n with 0 <= i < n (e.g. 0/4), got {text!r}")
+        raise argparse.ArgumentTypeError(f"--shard takes i/n with 0 <= i < n (e.g. 0/4), got {text!r}")
     return i, n
 
 
@@ -222,14 +218,6 @@ def load_results(out):
     return res
 
 
-def save_png(fig, path, dpi=110):
-    """Save a matplotlib figure as PNG atomically and close it."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    plt.close(fig)
-    pirig.write_atomic(path, buf.getvalue())
-
-
 def plot_curves(res, env_name, path):
     """Final object distance vs epoch (the paper's Figs. 2-4) and final hand distance, mean and
     95% CI band per method."""
@@ -254,7 +242,10 @@ def plot_curves(res, env_name, path):
     axes[1].set_title("hand")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    save_png(fig, path)
+    buf = io.BytesIO()  # written atomically
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    pirig.write_atomic(path, buf.getvalue())
 
 
 def overlaps(a, b):
@@ -268,7 +259,7 @@ def table1(res, env_name):
     lines = [f"### {ENV_LABEL[env_name]}", "",
              "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | moved | "
              "goal validity | paper VAE | paper Image | paper Object |", "|---" * 12 + "|"]
-    ref, words, notes = {}, [], False
+    ref, words = {}, []
     for method in pirig.METHODS:
         finals = [f for f, _ in res.get((env_name, method), [])]
         if not finals:
@@ -277,11 +268,8 @@ def table1(res, env_name):
                 (("vae_distance", 3), ("image_distance", 3), ("object_distance", 3), ("hand_distance", 3),
                  ("success", 2), ("moved", 2))]
         val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f["goal_validity_rate"] for f in finals]), 2)
-        old_judge = method != "oracle" and any(f.get("judge_tau") is None for f in finals)
         paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
-        lines.append(f"| {METHOD_LABEL[method]} | {len(finals)} | " + " | ".join(cols + [val + " †" * old_judge]
-                                                                               + paper) + " |")
-        notes = notes or old_judge
+        lines.append(f"| {METHOD_LABEL[method]} | {len(finals)} | " + " | ".join(cols + [val] + paper) + " |")
         # the reference is the same for every method of a seed (same goals and resets)
         ref.update({f["seed"]: f["not_moved_distance"] for f in finals if "not_moved_distance" in f})
         obj, moved = mean_ci([f["object_distance"] for f in finals]), [f.get("moved") for f in finals]
@@ -294,8 +282,6 @@ def table1(res, env_name):
     steps = sorted({int(f["env_steps"]) for f, _ in sum((res[k] for k in res if k[0] == env_name), [])})
     lines += ["", f"Epochs per run: {epochs}; env steps per run: {steps}. 'moved': share of evaluation "
               "episodes whose object ended more than 1 cm from its start."]
-    if notes:
-        lines.append("† Judged by an earlier judge (the read-off state's `is_valid`), which blank images can fool.")
     if words:
         lines.append(f"Did not move the object: {', '.join(words)} (object distance within the 'not moved' "
                      "interval, or no episode moved it by 1 cm).")
@@ -416,36 +402,6 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"run_all.py: {message}\n")
 
 
-@torch.no_grad()
-def goal_stats(run_dir, n_candidates=None, horizon=None, n_starts=100):
-    """PI-RIG's Eq. (11) goals under every candidate weighting of Config.sampler, through the p3-VAE of a
-    finished run, from n_starts seeded exploration starts; every weighting draws from the same candidates
-    and scores -> {sampler: dict(valid, from_start, spread)}: the share of goals whose physical state
-    f_I^theta(z_I) is valid (env.is_valid), the object's mean distance from where it starts and the
-    spread of its goal positions (mean std per axis), in metres."""
-    env, cfg, space = pirig.load_run(run_dir)
-    if not isinstance(space, pirig.PIRIGGoals):
-        raise ValueError(f"goal statistics read the p3-VAE's physical state: {run_dir} is not a pirig run")
-    model, obj, N = space.model, env._goal_index[env.object_index], n_candidates or cfg.n_candidates
-    starts = np.stack([env.reset(seed=i, explore=True)[0]["image"] for i in range(n_starts)])
-    z_now = model.encode(starts).numpy()
-    z = model.sample_prior(n_starts * N, generator=torch.Generator().manual_seed(0)).reshape(n_starts, N, -1)
-    P, R = pirig.pirig_scores(model, z, z_now, horizon or cfg.horizon or env.max_episode_steps)
-
-    def states(z):  # latents -> physical states (n, S) through f_I^theta and the physics layer
-        return model.physics.to_ode(model.physical_state(torch.as_tensor(z)))[:, :env.state_dim].numpy()
-
-    s_now, stats = states(z_now), {}
-    for name, weights in pirig.SAMPLER_WEIGHTS.items():
-        w, rng = weights(P, R), np.random.default_rng(0)  # and the same random numbers for each
-        s_goal = states(z[np.arange(n_starts), [pirig.sir_draw(w[b], rng) for b in range(n_starts)]])
-        stats[name] = dict(valid=float(np.mean([env.is_valid(g) for g in s_goal])),
-                           from_start=float(np.linalg.norm(s_goal[:, obj] - s_now[:, obj], axis=1).mean()),
-                           spread=float(s_goal[:, obj].std(0).mean()))
-    env.close()
-    return stats
-
-
 def parse_args(argv):
     p = OneLineParser(description="Run every comparison of the PI-RIG paper and write the report.")
     p.add_argument("--quick", action="store_true", help="tiny budget: all envs x methods, 1 seed, minutes")
@@ -458,21 +414,13 @@ def parse_args(argv):
     p.add_argument("--epochs", type=int, default=None, help="override the budget's RL epochs")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs, one torch thread each")
     p.add_argument("--out", default=None, help="results folder (default: results, --quick: results_quick)")
-    p.add_argument("--shard", default=None, help="i/n: run only the i-th of n slices of the runs")
+    p.add_argument("--shard", type=parse_shard, default=(0, 1), help="i/n: run only the i-th of n slices of the runs")
     p.add_argument("--report-only", action="store_true", help="only aggregate the finished runs under --out")
-    p.add_argument("--goal-stats", metavar="RUN_DIR", help="print the Eq. (11) goal statistics of a finished pirig run "
-                   "under every sampler weighting (pirig.Config.sampler), then exit")
-    p.add_argument("--horizon", type=int, default=None, help="with --goal-stats: R's horizon (default: the run's)")
-    p.add_argument("--n-candidates", type=int, default=None, help="with --goal-stats: N (default: the run's)")
     args = p.parse_args(argv)
     if args.workers < 1:
         p.exit(2, "run_all.py: --workers must be >= 1\n")
     if args.epochs is not None and args.epochs < 1:
         p.exit(2, "run_all.py: --epochs must be >= 1\n")
-    try:
-        args.shard = parse_shard(args.shard) if args.shard else (0, 1)
-    except ValueError as e:
-        p.exit(2, f"run_all.py: {e}\n")
     args.methods = ["pirig", *ABLATIONS] if args.ablations else args.methods
     args.budget = args.budget or ("quick" if args.quick else "default")
     args.seeds = args.seeds if args.seeds is not None else ([0, 1, 2] if args.budget == "default" else [0])
@@ -483,11 +431,6 @@ def parse_args(argv):
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill = Ctrl-C: the workers stop too
-    if args.goal_stats:
-        print("sampler  valid  object from start (m)  spread (m)")
-        for name, st in goal_stats(args.goal_stats, args.n_candidates, args.horizon).items():
-            print(f"{name:7s}  {st['valid']:.3f}  {st['from_start']:21.3f}  {st['spread']:10.3f}")
-        return
     if not args.report_only:
         runs = shard(plan(args.envs, args.methods, args.seeds), *args.shard)
         print(f"{len(runs)} run(s), budget '{args.budget}', {args.workers} worker(s), results in {args.out}/")

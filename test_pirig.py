@@ -28,6 +28,13 @@ import vae
 torch.set_num_threads(1)  # the CI machine has 2 cores; tests are measured on one
 
 
+@pytest.fixture(autouse=True)
+def short_kl_warm_up(monkeypatch):
+    """The pipeline's beta-VAEs train >= 300 steps for their KL warm-up (vae.WARMUP_*); the tests' tiny fits 20."""
+    monkeypatch.setattr(vae, "WARMUP_HOLD", 10)
+    monkeypatch.setattr(vae, "WARMUP_STEPS", 10)
+
+
 # ==============================================================================================
 # envs: Tests of envs.py: frames, seeding, rewards, bad input, validity, camera, solvability.
 # ==============================================================================================
@@ -1166,7 +1173,7 @@ def test_td3_her_learns_point_reaching_fast():
 # pirig and run_all
 # ==============================================================================================
 
-TINY = dict(n_collect=240, vae_epochs=1, vae_batch=32, epochs=2, steps_per_epoch=100, eval_goals=2,
+TINY = dict(n_collect=240, vae_epochs=1, beta_vae_epochs=1, vae_batch=32, epochs=2, steps_per_epoch=100, eval_goals=2,
             validity_goals=24, judge_frames=240, regressor_epochs=1, n_candidates=16, skew_retrain_every=1,
             skew_retrain_steps=2, skew_pool=48, skew_K=2)
 
@@ -1210,20 +1217,32 @@ def test_zero_epochs_trains_only_the_vae_and_draws_it(tmp_path, shared_cache):
     assert not os.path.exists(tmp_path / "progress.csv")
 
 
-def test_goal_stats_of_a_vae_only_run_show_what_each_sampler_weighting_does(tmp_path, shared_cache):
-    cfg = dataclasses.replace(tiny_config(cache_dir=shared_cache), epochs=0, validity_goals=0)
-    final = pirig.train("pusher", "pirig", cfg, str(tmp_path), log=lambda s: None)
-    assert final["goal_validity_rate"] is None  # validity_goals = 0: no judge
-    pirig.train("pusher", "oracle", cfg, str(tmp_path / "oracle"), log=lambda s: None)
-    with pytest.raises(ValueError, match="not a pirig run"):
-        run_all.goal_stats(str(tmp_path / "oracle"))
-    stats = run_all.goal_stats(str(tmp_path), n_candidates=40, horizon=1, n_starts=40)
-    assert list(stats) == list(pirig.SAMPLER_WEIGHTS)
-    # one control step moves the hand 2 cm: R keeps the goal's puck nearer its start than p(z) does
-    assert stats["P"]["valid"] > stats["none"]["valid"]  # P filters out invalid physical states
-    assert stats["R"]["from_start"] < 0.9 * stats["none"]["from_start"]
-    assert stats["PR"]["from_start"] < 0.9 * stats["P"]["from_start"]
-    assert stats["top1"]["spread"] <= stats["PR"]["spread"] + 1e-9
+@torch.no_grad()
+def test_eq11_P_makes_pusher_goals_valid_and_R_keeps_them_near_the_start():
+    """Coursework exercise 6: one Eq. (11) goal from each of 100 seeded exploration starts under every
+    candidate weighting of Config.sampler (PR, P, R, top1, none), all from the same 100 candidates and
+    random numbers. The p3-VAE's f_I^theta is the de-normalisation it starts as, so the physics alone
+    (P, R with a 3-step rollout) decides; z_now holds each start's true state. Printed (-s): the share of
+    valid goal states (env.is_valid), the puck's mean distance from its start, the spread of its goals."""
+    env, B, N = envs.make("pusher"), 100, 100
+    data = envs.collect(env, 1000, np.random.default_rng(0), physics.PHYSICS["pusher"].act, log=None)
+    model = vae.build_vae("pirig", "pusher", env.camera_matrix(), data["state"])  # normalised as the data
+    starts = np.stack([env.reset(seed=i, explore=True, render=False)[0]["state"] for i in range(B)])
+    z_now = torch.cat([model.normalise(starts), torch.zeros(B, model.dim_E)], 1)
+    z = model.sample_prior(B * N, generator=torch.Generator().manual_seed(0)).reshape(B, N, -1)
+    P, R = pirig.pirig_scores(model, z, z_now, horizon=3)
+    stats = {}
+    print("\nsampler  valid  puck from start (m)  spread (m)")
+    for name, weights in pirig.SAMPLER_WEIGHTS.items():
+        w, draws = weights(P, R), np.random.default_rng(0)  # the same random numbers for each
+        goal = model.physical_state(z[np.arange(B), [pirig.sir_draw(w[b], draws) for b in range(B)]]).numpy()
+        stats[name] = (env.is_valid(goal).mean(), np.linalg.norm(goal[:, 2:] - starts[:, 2:], axis=1).mean(),
+                       goal[:, 2:].std(0).mean())
+        print(f"{name:7s}  {stats[name][0]:.2f}  {stats[name][1]:19.3f}  {stats[name][2]:10.3f}")
+    assert stats["P"][0] > stats["none"][0] + 0.1  # P filters out invalid physical states
+    assert stats["R"][1] < 0.9 * stats["none"][1]  # a 3-step rollout moves the hand 6 cm at most
+    assert stats["PR"][1] < 0.9 * stats["P"][1]  # R keeps Eq. (11)'s puck goals nearer the start
+    assert stats["top1"][2] <= stats["PR"][2] + 1e-9
 
 
 def test_sir_draw_frequencies_match_P_times_R():
@@ -1544,7 +1563,7 @@ def test_report_lists_judges_not_moved_reference_and_paired_ablations(tmp_path):
 # experiments (None) print a figure instead, so here they only have to apply.
 COURSEWORK_CHECKS = {"rk4_euler": "rk4_global", "stop_gradient": "stops_gradient_to_decoder", "sir_top1": "sir_draw",
                      "fk_elbow": "layout_and_keypoints and reacher", "no_energy": "energy_term",
-                     "no_reachability": None, "her_off": None}
+                     "no_reachability": "eq11_P_makes", "her_off": None}
 
 
 def _pytest_in(folder, select):

@@ -50,10 +50,8 @@ SIGMA_X = 0.1
 # Soft-argmax temperature of the beta-VAE's / CC-VAE's ConvEncoder (scaled=True), see ConvEncoder
 KEYPOINT_TEMP = 20.0
 # beta of Eqs. (3)-(4), beta-VAE and CC-VAE: a pixel's squared error weighs 1/(2 sigma_x^2 beta) = 5 per KL
-# nat. rlkit's RIG pusher (10/128, Bernoulli summed over 48x48x3, curvature 1/(p(1-p))): 0.5/(0.25 beta)
-# = 26 per mid-grey pixel, x (48/84)^2 for an object's pixel count: ~8. Measured on the pusher (4500 frames,
-# 6 epochs): beta = 3 leaves the aggregate posterior 0.8-2.4 wide per dim (prior goals off the data), beta = 10
-# with train_vae's KL warm-up 0.6-1.8; without the warm-up beta = 4 never left the mean frame.
+# nat; rlkit's RIG pusher (10/128, Bernoulli over 48x48x3) about 8 per object pixel. On the pusher, beta = 3
+# left the aggregate posterior 0.8-2.4 wide per dim, beta = 10 with train_vae's KL warm-up 0.6-1.8.
 BETA = 10.0
 
 
@@ -438,7 +436,7 @@ class Renderer(nn.Module):
 
 class P3Decoder(nn.Module):
     """Eq. (5): E[x] = f_E(F[f_I^theta(z_I), z_E]), F = physics.rollout: k RK4 control steps from
-    to_ode(y) under the action (B, A) held, or one per step (k, B, A)."""
+    to_ode(y) under the action (B, A) held."""
 
     def __init__(self, physics, camera_matrix, state_mean, state_std, dim_E, sigma_px):
         super().__init__()
