@@ -187,7 +187,7 @@ class GoalEnv:
     """Gymnasium-style goal env on one MuJoCo scene, rendered to 84x84 uint8 by one mujoco.Renderer
     of the fixed camera "cam" (created on the first frame, freed by close()). Subclasses define the
     scene (`_xml`: MJCF, every number from SCENE), the servo box (`_servo_limits`), validity, goals,
-    key points and, where qpos is not simply the state, the state <-> qpos maps."""
+    and, where qpos is not simply the state, the state <-> qpos maps."""
 
     name = None
 
@@ -367,7 +367,7 @@ class GoalEnv:
         # one goal (the step reward): a float, without np.linalg.norm's overhead
         return -_norm(d) if d.ndim == 1 else -np.linalg.norm(d, axis=-1)
 
-    # -- validity, goals, key points -----------------------------------------------------------
+    # -- validity and goals -------------------------------------------------------------------
     def violations(self, state):
         """{name: magnitude >= 0 (m or rad)}; floats for a (S,) state, (N,) arrays for (N, S)."""
         s = np.asarray(state, dtype=np.float64)
@@ -399,11 +399,6 @@ class GoalEnv:
 
     def goal_of(self, state):
         return np.asarray(state, dtype=np.float32)[..., self._goal_index]
-
-    def keypoints(self, state):
-        """{part: world xyz} of the rendered parts: (3,) each for a (S,) state, (N, 3) for (N, S)."""
-        kp = self._keypoints(np.atleast_2d(np.asarray(state, dtype=np.float64)))
-        return {k: v[0] for k, v in kp.items()} if np.ndim(state) == 1 else kp
 
 
 def _norm(v):
@@ -529,12 +524,6 @@ class Reacher(GoalEnv):
         cost = sum(self._violations(states.astype(np.float64)).values())
         return states[int(np.argmin(cost))]
 
-    def _keypoints(self, s):
-        elbow, tip = self.fk(s[:, :2])
-        z = np.full((len(s), 1), self.scene["arm_z"])  # the arm plane, as rendered
-        base = np.broadcast_to(np.asarray(self.scene["base_xy"], float), elbow.shape)
-        return {"base": np.hstack([base, z]), "elbow": np.hstack([elbow, z]), "tip": np.hstack([tip, z])}
-
 
 # Pusher: position-controlled hand pushes a quasi-static puck; goal = hand xy + puck xy. -----------
 class Pusher(GoalEnv):
@@ -626,10 +615,6 @@ class Pusher(GoalEnv):
         n = np.linalg.norm(puck - hand, axis=-1, keepdims=True)  # a wall stopped it: move the hand back
         hand = np.where(n < gap, np.clip(puck - gap * u, sc["hand_low"], sc["hand_high"]), hand)
         return np.concatenate([hand, puck], -1)
-
-    def _keypoints(self, s):
-        z = np.full((len(s), 1), self.scene["puck_height"] / 2)
-        return {"hand": np.hstack([s[:, :2], z]), "puck": np.hstack([s[:, 2:4], z])}
 
 
 # PickPlace: hand xyz + two-finger gripper and one cube; goal = hand xyz + cube xyz. ---------------
@@ -795,10 +780,6 @@ class PickPlace(GoalEnv):
         s = self.scene
         grip = 2 * s["cube_half"] if goal[5] > cube_rest_z(s) else s["grip_range"][1]  # lifted: held
         return np.concatenate([goal[:3], [grip], goal[3:]])
-
-    def _keypoints(self, s):
-        parts = self._parts(s)
-        return {"hand": s[:, :3], "cube": s[:, 4:7], "pad_l": parts["pad_l"][0], "pad_r": parts["pad_r"][0]}
 
 
 _CLASSES = {"reacher": Reacher, "pusher": Pusher, "pickplace": PickPlace}

@@ -259,7 +259,7 @@ class ReacherModel(TaskModel):
         elbow, _ = self.fk(y[:, :2])
         base = self.c("base_xy", y).expand_as(elbow)
         z = self.c("arm_z", y).expand(y.shape[0], 1)
-        pts = [base, elbow, y[:, 2:4]]  # the tip key point is the state's tip (as env.keypoints)
+        pts = [base, elbow, y[:, 2:4]]  # the tip key point is the state's tip (the simulator's "tip" site)
         return torch.stack([torch.cat([p, z], -1) for p in pts], 1)  # (B, 3, 3)
 
     def violations(self, y):

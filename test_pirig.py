@@ -62,6 +62,23 @@ def _mask(image, colour):
     return COLOURS[colour](image.astype(np.int32))
 
 
+# The key points the physics layer must draw, as MuJoCo poses them: (kind, name) of a body, geom or site
+SIM_KEYPOINTS = {"reacher": dict(base=("body", "link1"), elbow=("body", "link2"), tip=("site", "tip")),
+                 "pusher": dict(hand=("geom", "hand"), puck=("geom", "puck")),
+                 "pickplace": dict(hand=("body", "hand"), cube=("geom", "cube"), pad_l=("geom", "pad_l"),
+                                   pad_r=("geom", "pad_r"))}
+
+
+def sim_keypoints(env, states):
+    """{part: world xyz} read off the simulator set to each state: (3,) for a (S,) state, (N, 3) for (N, S)."""
+    out = {k: [] for k in SIM_KEYPOINTS[env.name]}
+    for s in np.atleast_2d(states):
+        env.set_state(s)
+        for k, (kind, name) in SIM_KEYPOINTS[env.name].items():
+            out[k].append(getattr(env.data, kind)(name).xpos.copy())
+    return {k: np.array(v) if np.ndim(states) == 2 else v[0] for k, v in out.items()}
+
+
 @pytest.mark.parametrize("name", envs.ENVS)
 def test_frame_shape_dtype_and_parts_visible(all_envs, name):
     env = all_envs[name]
@@ -289,7 +306,7 @@ def test_camera_matrix_projects_to_rendered_centroid(all_envs, name, part, colou
         rows, cols = np.nonzero(_mask(env.render(state), colour))
         assert len(rows) >= 4
         centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])  # pixel centres, (u, v)
-        uvw = P @ np.append(env.keypoints(state)[part], 1.0)
+        uvw = P @ np.append(sim_keypoints(env, state)[part], 1.0)
         assert np.linalg.norm(uvw[:2] / uvw[2] - centroid) < 2.0
 
 
@@ -408,14 +425,14 @@ def test_rk4_global_error_falls_16x_when_h_halves():
 # ------------------------------------------------------------------ layout and key points
 @pytest.mark.parametrize("name", envs.ENVS)
 def test_model_layout_and_keypoints_match_env(name):
-    """State layout from envs.SCENE; forward_kinematics equals env.keypoints (what is rendered)."""
+    """State layout from envs.SCENE; forward_kinematics equals the simulator's poses (what is rendered)."""
     env, m = envs.make(name), physics.PHYSICS[name]
     assert m.state_names == tuple(envs.SCENE[name]["state_names"])
     assert m.state_dim == env.state_dim and m.action_dim == env.action_dim and m.dt == env.dt
     assert m.ode_dim >= m.state_dim
     rng = np.random.default_rng(1)
     states = np.stack([env.sample_state(rng) for _ in range(20)])
-    kp_env = env.keypoints(states)
+    kp_env = sim_keypoints(env, states)
     kp = m.forward_kinematics(m.to_ode(torch.tensor(states, dtype=torch.float64)))
     assert kp.shape == (20, len(m.keypoint_names), 3)
     assert set(m.keypoint_names) == set(kp_env)
@@ -840,7 +857,7 @@ def test_keypoint_map_peaks_where_camera_matrix_projects(env_name):
     assert maps.shape[1:] == (K + len(layer.links), 84, 84)
     checked = 0
     for b in range(len(state)):
-        kp = env.keypoints(state[b])
+        kp = sim_keypoints(env, state[b])
         for k, name in enumerate(ph.keypoint_names):
             if name not in kp:
                 continue
