@@ -577,12 +577,14 @@ class StateRegressor(nn.Module):
 
 
 def gaussian_blur(x, sigma):
-    """(N, 1, H, W) through a separable Gaussian of sigma px (3 sigma each side, edges replicated)."""
-    r = int(3 * sigma)
-    k = torch.exp(-torch.arange(-r, r + 1.0) ** 2 / (2 * sigma ** 2))
-    k = (k / k.sum()).view(1, 1, 1, -1)
-    x = nn.functional.pad(x, (r, r, r, r), mode="replicate")
-    return nn.functional.conv2d(nn.functional.conv2d(x, k), k.transpose(2, 3))
+    """(N, 1, H, W) through a separable Gaussian of sigma px (3 sigma each side, edges replicated), as
+    B_H x B_W^T with the (n, n) blur matrices B (far faster on a CPU than a one-channel conv2d)."""
+    def blur_matrix(n):
+        offsets = torch.arange(-int(3 * sigma), int(3 * sigma) + 1.0)
+        k = torch.exp(-offsets ** 2 / (2 * sigma ** 2))
+        src = (torch.arange(n)[:, None] + offsets.long()).clamp(0, n - 1)  # replicated edges
+        return torch.zeros(n, n).scatter_add_(1, src, (k / k.sum()).expand(n, -1))  # (n, n)
+    return blur_matrix(x.shape[-2]) @ x @ blur_matrix(x.shape[-1]).T  # (N, 1, H, W)
 
 
 def band_pass(images, fine=2.0, coarse=8.0):
