@@ -1232,6 +1232,21 @@ def test_zero_epochs_trains_only_the_vae_and_draws_it(tmp_path, shared_cache):
     assert "object_distance" not in final and 0.0 <= final["goal_validity_rate"] <= 1.0
     assert {"imagined_goals.png", "reconstructions.png", "vae.pt"} <= set(os.listdir(tmp_path))
     assert not os.path.exists(tmp_path / "progress.csv")
+    final = pirig.train("pusher", "rig", dataclasses.replace(cfg, validity_goals=0), str(tmp_path / "b"), log=lambda s: None)
+    assert final["goal_validity_rate"] is None  # validity_goals = 0: no judge
+
+
+def test_gaussian_blur_matches_a_replicate_padded_convolution():
+    """pirig.gaussian_blur (blur matrices) against torch's conv2d with replicate padding, at two sizes."""
+    x = torch.rand(6, 1, 84, 84, generator=torch.Generator().manual_seed(0))
+    for sigma, img in ((2.0, x), (1.5, x[..., :21, :30])):
+        r = int(3 * sigma)
+        k = torch.exp(-torch.arange(-r, r + 1.0) ** 2 / (2 * sigma ** 2))
+        k = (k / k.sum()).view(1, 1, 1, -1)
+        F = torch.nn.functional
+        ref = F.conv2d(F.conv2d(F.pad(img, (r, r, r, r), mode="replicate"), k), k.transpose(2, 3))
+        assert torch.allclose(pirig.gaussian_blur(img, sigma), ref, atol=1e-6)
+    assert torch.allclose(pirig.gaussian_blur(torch.full((1, 1, 9, 9), 0.3), 2.0), torch.tensor(0.3))  # a constant
 
 
 @torch.no_grad()
