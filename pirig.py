@@ -265,9 +265,12 @@ SAMPLER_WEIGHTS = {"PR": lambda P, R: P * R, "P": lambda P, R: P, "R": lambda P,
 
 def pirig_goal(model, z_now, n_candidates, horizon, rng, generator, weights="PR"):
     """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps; one goal per row of z_now.
-    weights (Config.sampler) names the step-4 weights: P * R, or an ablation's P, R or none."""
+    weights (Config.sampler) names the step-4 weights: P * R, or an ablation's P, R or none.
+    A goal is a physical state: the candidates draw z_I from the prior and keep the current frame's
+    appearance z_E (the frames' mu_E sit far from N(0, I), and a prior z_E paints no valid scene)."""
     B = len(z_now)  # (B, D) current latents
     z = model.sample_prior(B * n_candidates, generator=generator).reshape(B, n_candidates, -1)  # step 1
+    z[:, :, model.dim_I:] = torch.as_tensor(z_now)[:, None, model.dim_I:]  # z_E of the current frame
     P, R = pirig_scores(model, z, z_now, horizon)                           # steps 2-3
     w = SAMPLER_WEIGHTS[weights](P, R)
     pick = [sir_draw(w[b], rng) for b in range(B)]                          # step 4: prob. ~ P * R
@@ -374,8 +377,8 @@ class PIRIGGoals(GoalSpace):
             self.pool = np.concatenate([self.goals, *([] if self.pool is None else [self.pool])])[:self.POOL]
 
     def reward(self, achieved_goal, goal):
-        """-||z_I - z_g,I||: a goal is the physical state z_I; z_E (appearance) is no part of it (the
-        frames' mu_E sit ~7 prior std from every N(0, I) candidate's z_E, a gap no action closes)."""
+        """-||z_I - z_g,I||: a goal is the physical state z_I; z_E (appearance, which no action
+        changes) is no part of it."""
         I = self.model.dim_I
         return super().reward(np.asarray(achieved_goal)[..., :I], np.asarray(goal)[..., :I])
 

@@ -1295,6 +1295,8 @@ def test_sir_draw_frequencies_match_P_times_R():
 class _KnownScoresModel:
     """Stand-in with a fixed candidate set whose P and R are known, to test pirig_goal's draw."""
 
+    dim_I = 1  # the candidate's only dimension is z_I
+
     def __init__(self, P, R):
         self.P, self.R = P, R
         self.physics = self
@@ -1350,6 +1352,10 @@ def test_pirig_her_env_goals_come_from_its_own_sampler_pool_and_its_reward_reads
     space = pirig.PIRIGGoals(env, model, cfg, np.random.default_rng(0), torch.Generator().manual_seed(0))
     space.begin_epoch(np.arange(4), np.zeros(4, bool))
     first = space.goals
+    starts = np.stack([env.reset(seed=i)[0]["image"] for i in range(4)])
+    z_now = space.encode(starts)  # each goal keeps its start frame's z_E; its z_I is a prior draw
+    np.testing.assert_allclose(first[:, model.dim_I:], z_now[:, model.dim_I:], atol=1e-5)
+    assert np.abs(first[:, :model.dim_I] - z_now[:, :model.dim_I]).max() > 0.1
     space.begin_epoch(np.arange(4, 7), np.zeros(3, bool))
     np.testing.assert_array_equal(space.pool, np.concatenate([space.goals, first]))  # this epoch's first
     assert space.pool.shape == (7, model.latent_dim)

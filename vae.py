@@ -418,7 +418,8 @@ class Renderer(nn.Module):
         # cannot know where the table edges are, a learned background can; objects are residuals on it.
         self.background = nn.Parameter(torch.zeros(1, 12, 42, 42))
         # z_E enters with zero weights, used only for what the key points do not explain (nothing, in
-        # these fixed-appearance scenes): q(z_E|x) can stay at the prior, prior samples are not tinted.
+        # these fixed-appearance scenes). q(z_E|x) still leaves the prior (on the pusher, mu_E ~ 5 in
+        # every frame), so Eq. (11)'s goals keep the current frame's z_E (pirig.pirig_goal).
         with torch.no_grad():
             self.down1.weight[:, 4 * num_maps:].zero_()
 
