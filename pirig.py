@@ -71,7 +71,7 @@ class Config:
     w_energy: float = arg(10.0, "p3-VAE physics loss: weight of the energy-bound term (Sec. 4.3)")
     stop_gradient: bool = arg(True, "U(x) of Eq. (9) leaves the decoder alone (p3-VAE's stop-gradient)")
     rig_labels: bool = arg(False, "RIG's beta-VAE also fits L_c on the labelled frames (labels without physics)")
-    skew_alpha: float = arg(-1.0, "alpha of Skew-Fit's weights p^(x)^alpha")
+    skew_alpha: float = arg(-0.25, "alpha of Skew-Fit's weights p^(x)^alpha (its paper: -1)")
     skew_K: int = arg(10, "importance samples of Skew-Fit's p^(x)")
     skew_pool: int = arg(1000, "replay frames scored by p^(x) at each Skew-Fit retrain")
     skew_retrain_every: int = arg(3, "epochs between Skew-Fit's online VAE retrains")

@@ -1451,6 +1451,21 @@ def test_render_and_compare_accepts_real_frames_and_rejects_empty_and_invalid_on
     assert (pirig.band_pass(x) - pirig.band_pass(x + 0.1)).abs().max() < 1e-5
 
 
+def test_skew_log_p_with_one_sample_is_the_unit_variance_importance_weight():
+    torch.manual_seed(0)
+    model = vae.BetaVAE(3).eval()
+    frames = torch.randint(0, 256, (4, 84, 84, 3), dtype=torch.uint8)
+    got = vae.skew_log_p(model, frames, K=1, generator=torch.Generator().manual_seed(5))
+    x = vae.as_image_tensor(frames)  # (4, 3, 84, 84) in [0, 1]
+    mu, logvar = model.encode_dist(x)
+    z = vae.reparameterize(mu, logvar, torch.Generator().manual_seed(5))  # the same draw
+    D = torch.distributions
+    log_px = D.Normal(model.decode_mean(z), 1.0).log_prob(x).flatten(1).sum(1)
+    log_pz = D.Normal(torch.zeros_like(z), 1.0).log_prob(z).sum(1)
+    log_qz = D.Normal(mu, (0.5 * logvar).exp()).log_prob(z).sum(1)
+    torch.testing.assert_close(got, (log_px + log_pz - log_qz).detach(), rtol=1e-5, atol=0.05)
+
+
 def test_skew_weights_favour_rare_frames():
     torch.manual_seed(0)
     env = envs.make("pusher")

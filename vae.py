@@ -313,16 +313,18 @@ class ConditionalVAE(ImageVAE):
 
 
 @torch.no_grad()
-def skew_log_p(model, x, K: int = 10, generator=None):
+def skew_log_p(model, x, K: int = 10, generator=None, sigma: float = 1.0):
     """Importance-sampled log p^(x) (Skew-Fit, Pong et al. 2020) -> (B,), for every model here (a
     ConditionalVAE's frame is its own context): log p^(x) = logmeanexp_k [log p(x|z_k) + log p(z_k) -
-    log q(z_k|x)], z_k ~ q(z|x), k = 1..K."""
+    log q(z_k|x)], z_k ~ q(z|x), k = 1..K. p(x|z) = N(x; x_hat(z), sigma^2 I) with sigma = 1, as rlkit's
+    Skew-Fit scores frames ("gaussian_identity_variance") whatever the training likelihood: with the
+    training sigma_x = 0.1, log p^ of pusher frames spreads ~1000 nats and p^(x)^alpha sits on one frame."""
     x = as_image_tensor(x)
     mu, logvar = model.encode_dist(x)
     terms = []
     for _ in range(K):
         z = reparameterize(mu, logvar, generator)
-        log_px = reconstruction_log_lik(x, model.decode_mean(z), model.sigma_x)
+        log_px = reconstruction_log_lik(x, model.decode_mean(z), sigma)
         terms.append(log_px + std_normal_log_prob(z) - diag_normal_log_prob(z, mu, logvar))
     return torch.logsumexp(torch.stack(terms, 0), 0) - math.log(K)  # (K, B) -> (B,)
 
