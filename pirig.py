@@ -17,7 +17,7 @@ goals are drawn, and the reward.
   skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -1; its
            exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
-  oracle   true states; goal and reward -||s - s_g|| on the true goal or its object part (oracle_goal).
+  oracle   true states; goal and reward -||s - s_g|| on the true goal s_g = [hand, object].
 
 Metrics at the last step of each evaluation episode: object and hand distance, VAE distance
 ||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
@@ -81,7 +81,6 @@ class Config:
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate (0: no judge)")
     judge_frames: int = arg(2000, "exploration frames of the validity judge's own (the same at every budget)")
     regressor_epochs: int = arg(8, "passes of the validity judge's state regressor over its frames")
-    oracle_goal: str = arg("state", "the Oracle's goal: the whole 'state' (hand + object) or its 'object' part")
     seed: int = arg(0, "seed of the run; every other seed derives from it (seeds_of)")
     cache_dir: str = arg("", "folder caching the per-(env, seed) data and judge ('' = no cache)")
     td3: TD3Config = dataclasses.field(default_factory=TD3Config, metadata=dict(help="the agent (agent.py)"))
@@ -479,37 +478,33 @@ class SkewFitGoals(GoalSpace):
 
 
 class OracleGoals(GoalSpace):
-    """Oracle: true states. Config.oracle_goal picks the part of the true goal it is given and
-    rewarded on (env.compute_reward): "state", s_g = [hand, object], the visual methods' own task, or
-    "object", env.object_index only (what Table 1 scores); the reacher's goal is its object either way."""
+    """Oracle: true states, given and rewarded (env.compute_reward) on the whole true goal s_g =
+    [hand, object], the visual methods' own task; the reacher's goal is its fingertip."""
 
     latent = False
 
     def __init__(self, env, model, cfg, rng, generator):
         super().__init__(env, model, cfg, rng, generator)
-        if cfg.oracle_goal not in ("object", "state"):
-            raise ValueError(f"oracle_goal must be 'object' or 'state', got {cfg.oracle_goal!r}")
-        self.gi = env.object_index if cfg.oracle_goal == "object" else np.arange(env.goal_dim)
-        self.obs_dim, self.goal_dim = env.state_dim, len(self.gi)
-        self.pool = np.stack([env.sample_goal(rng)[self.gi] for _ in range(10_000)]).astype(np.float32)
+        self.obs_dim, self.goal_dim = env.state_dim, env.goal_dim
+        self.pool = np.stack([env.sample_goal(rng) for _ in range(10_000)]).astype(np.float32)
 
     def observe(self, obs, x0):
         return obs["state"]
 
     def achieved(self, obs, observation):
-        return obs["achieved_goal"][self.gi]
+        return obs["achieved_goal"]
 
     def reward(self, achieved_goal, goal):
         return self.env.compute_reward(achieved_goal, goal)
 
     def episode_goal(self, k, obs):
-        return obs["desired_goal"][self.gi]
+        return obs["desired_goal"]
 
     def env_goals(self, n, rng):
         return self.pool[rng.integers(len(self.pool), size=n)]
 
     def eval_goal(self, obs, x_goal, x0):
-        return obs["desired_goal"][self.gi]
+        return obs["desired_goal"]
 
 
 GOAL_SPACES = dict(pirig=PIRIGGoals, rig=GoalSpace, skewfit=SkewFitGoals, ccrig=CCRIGGoals, oracle=OracleGoals)

@@ -348,18 +348,15 @@ def test_object_index_selects_what_the_object_distance_measures(all_envs, name):
         assert np.isclose(info["hand_distance"], np.linalg.norm(obs["achieved_goal"][h] - obs["desired_goal"][h]))
 
 
-def test_oracle_is_given_the_whole_goal_or_the_object_part_only():
+def test_oracle_is_given_the_whole_goal():
     env, rng = envs.make("pusher"), np.random.default_rng(0)
-    obj = pirig.OracleGoals(env, None, pirig.Config(oracle_goal="object"), rng, None)
-    whole = pirig.OracleGoals(env, None, pirig.Config(), rng, None)  # the default: hand + puck
-    assert list(obj.gi) == [2, 3] and list(whole.gi) == [0, 1, 2, 3]  # the puck of [hand, puck]
+    whole = pirig.OracleGoals(env, None, pirig.Config(), rng, None)  # hand + puck
+    assert (whole.obs_dim, whole.goal_dim) == (4, 4)
     obs, _ = env.reset(seed=0)
     ag, g = obs["achieved_goal"], obs["desired_goal"]
-    np.testing.assert_allclose(obj.episode_goal(0, obs), g[2:4])
-    np.testing.assert_allclose(obj.reward(ag[2:4], g[2:4]), -np.linalg.norm(ag[2:4] - g[2:4]), rtol=1e-6)
-    assert obj.env_goals(5, rng).shape == (5, 2)
-    with pytest.raises(ValueError, match="'object' or 'state'"):
-        pirig.OracleGoals(env, None, pirig.Config(oracle_goal="hand"), rng, None)
+    np.testing.assert_allclose(whole.episode_goal(0, obs), g)
+    np.testing.assert_allclose(whole.reward(ag, g), -np.linalg.norm(ag - g), rtol=1e-6)
+    assert whole.env_goals(5, rng).shape == (5, 4)
     env.close()
 
 
