@@ -115,18 +115,19 @@ def seed_everything(seed):
 
 # --- Plumbing: atomic files (an interrupted run never leaves a half-written result) -----------
 def write_atomic(path, data):
-    """Write bytes or str to path through a temporary file and a rename."""
+    """Write bytes, str or what data(file) writes (a callable) to path through a temporary file and a rename."""
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "wb") as f:
-        f.write(data.encode() if isinstance(data, str) else data)
+        if callable(data):
+            data(f)
+        else:
+            f.write(data.encode() if isinstance(data, str) else data)
     os.replace(tmp, path)
 
 
 def save_torch_atomic(obj, path):
     """torch.save of plain tensors, numbers and dicts (loadable with weights_only=True), atomically."""
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    write_atomic(path, buf.getvalue())
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 def write_csv_atomic(path, rows):
@@ -157,9 +158,7 @@ def collect_dataset(env, cfg):
                             physics.PHYSICS[env.name].act)
 
     def save(d, p):
-        buf = io.BytesIO()
-        np.savez(buf, **d)
-        write_atomic(p, buf.getvalue())
+        write_atomic(p, lambda f: np.savez(f, **d))
 
     def load(p):
         with np.load(p) as z:
@@ -726,9 +725,8 @@ def save_pairs(left, right, accepted, path, n=24, cols=4):
             im = np.asarray(im)
             tiles[k, 3:87, x0:x0 + 84] = im / 255.0 if im.dtype == np.uint8 else im.transpose(1, 2, 0)
     rows = tiles.reshape(-1, cols, 90, 174, 3).transpose(0, 2, 1, 3, 4)  # (R, 90, C, 174, 3)
-    buf = io.BytesIO()
-    Image.fromarray((rows.reshape(rows.shape[0] * 90, cols * 174, 3) * 255 + 0.5).astype(np.uint8)).save(buf, "png")
-    write_atomic(path, buf.getvalue())
+    image = Image.fromarray((rows.reshape(rows.shape[0] * 90, cols * 174, 3) * 255 + 0.5).astype(np.uint8))
+    write_atomic(path, lambda f: image.save(f, "png"))
 
 
 # --- The pipeline -----------------------------------------------------------------------------

@@ -17,7 +17,7 @@ and the figures. This module contains no algorithm code: it calls pirig.train.
 import argparse
 import csv
 import dataclasses
-import io
+import glob
 import json
 import math
 import multiprocessing as mp
@@ -128,8 +128,7 @@ def _worker(job):
     with open(os.path.join(d, "log.txt"), "w") as logf:
         def log(s):
             print(s, flush=True)
-            logf.write(s + "\n")
-            logf.flush()
+            print(s, file=logf, flush=True)
         t0 = time.time()
         method, overrides = variant(name)
         pirig.train(env_name, method, dataclasses.replace(cfg, **overrides), d, log=log)
@@ -139,17 +138,13 @@ def _worker(job):
 def execute(runs, budget, out, workers, epochs=None):
     """Prepare the shared data of each (env, seed), then every unfinished run, on `workers` processes."""
     todo = [r for r in runs if not os.path.exists(os.path.join(run_dir(out, *r), "final.json"))]
-    skipped = len(runs) - len(todo)
-    if skipped:
-        print(f"skipping {skipped} finished run(s)")
-    if not todo:
-        return
+    if len(todo) < len(runs):
+        print(f"skipping {len(runs) - len(todo)} finished run(s)")
     shared = sorted({(e, "_shared", s) for e, m, s in todo if m != "oracle"})
-    jobs = [("prepare", r, budget, out, epochs) for r in shared] + [("train", r, budget, out, epochs) for r in todo]
     t0 = time.time()
     # prepare first (data and judge of each env/seed), then the runs that share them
-    for stage in ("prepare", "train"):
-        stage_jobs = [j for j in jobs if j[0] == stage]
+    for stage, stage_runs in (("prepare", shared), ("train", todo)):
+        stage_jobs = [(stage, r, budget, out, epochs) for r in stage_runs]
         pool = None
         if workers == 1 or len(stage_jobs) <= 1:  # in this process: simplest to debug
             results = map(_worker, stage_jobs)
@@ -203,16 +198,11 @@ def load_results(out):
     res = {}
     for env_name in envs.ENVS:
         for method in (*pirig.METHODS, *ABLATIONS):
-            d = os.path.join(out, env_name, method)
-            if not os.path.isdir(d):
-                continue
-            for s in sorted(os.listdir(d)):
-                f = os.path.join(d, s, "final.json")
-                if not os.path.exists(f):
-                    continue
+            pattern = os.path.join(glob.escape(os.path.join(out, env_name, method)), "*", "final.json")
+            for f in sorted(glob.glob(pattern)):
                 with open(f) as fh:
                     final = json.load(fh)
-                with open(os.path.join(d, s, "progress.csv")) as fh:
+                with open(os.path.join(os.path.dirname(f), "progress.csv")) as fh:
                     rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(fh)]
                 res.setdefault((env_name, method), []).append((final, rows))
     return res
@@ -242,10 +232,8 @@ def plot_curves(res, env_name, path):
     axes[1].set_title("hand")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()  # written atomically
-    fig.savefig(buf, format="png", dpi=110)
+    pirig.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
-    pirig.write_atomic(path, buf.getvalue())
 
 
 def overlaps(a, b):
@@ -278,8 +266,8 @@ def table1(res, env_name):
     if ref:
         lines.append(f"| *not moved* (object left at its start) | {len(ref)} | | | "
                      f"{fmt(*mean_ci(list(ref.values())))} | | | 0.00 | | | | |")
-    epochs = sorted({len(rows) for _, rows in sum((res[k] for k in res if k[0] == env_name), [])})
-    steps = sorted({int(f["env_steps"]) for f, _ in sum((res[k] for k in res if k[0] == env_name), [])})
+    runs = [run for (e, _), env_runs in res.items() if e == env_name for run in env_runs]
+    epochs, steps = sorted({len(rows) for _, rows in runs}), sorted({int(f["env_steps"]) for f, _ in runs})
     lines += ["", f"Epochs per run: {epochs}; env steps per run: {steps}. 'moved': share of evaluation "
               "episodes whose object ended more than 1 cm from its start."]
     if words:
