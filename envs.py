@@ -336,8 +336,7 @@ class GoalEnv:
         if self._goal is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=np.float64)
-        # math.isfinite over the few Python floats: cheaper than np.isfinite(a).all() at this size
-        if a.shape != (self.action_dim,) or not all(map(math.isfinite, a.tolist())):
+        if a.shape != (self.action_dim,) or not np.isfinite(a).all():
             raise ValueError(f"{self.name}: action must be a finite array of shape ({self.action_dim},) "
                              f"in [-1, 1]; got shape {a.shape} with values {np.asarray(action).ravel()[:8]}")
         self._advance(np.minimum(np.maximum(a, -1.0), 1.0))  # out-of-range actions are clipped

@@ -19,10 +19,10 @@ References
 - Physics-integrated VAE with a known functional in the decoder: N. Takeishi, A. Kalousis,
   "Physics-integrated variational autoencoders for robust and interpretable generative
   modeling", NeurIPS 2021; p^3-VAE: G. Thoreau et al. 2022 (the paper's [thoreau2022physics]).
-The README's table "Equations -> code" names the function of each equation cited here.
 """
 import numpy as np
 import torch
+from torch.nn.functional import softplus  # softplus(x, beta) = log(1 + exp(beta x)) / beta: a C^inf max(0, x)
 
 import envs
 
@@ -66,11 +66,6 @@ HINGE_EPS = 1e-3  # m (or rad): width of the C^1 hinge used by the violations
 # L2), so a joint-limit excess weighs like the fingertip displacement it causes.
 W_LENGTH = 200.0
 SERVO_SLACK = 1.05  # servos settle up to a residual (<= 2% extra travel): energy bounds allow 5% more
-
-
-def softplus(x, beta):
-    """softplus_beta(x) = log(1 + exp(beta x)) / beta: a C^inf max(0, x) (torch's, with sharpness beta)."""
-    return torch.nn.functional.softplus(x, beta=beta)
 
 
 def smooth_hinge(x, eps=HINGE_EPS):
@@ -220,8 +215,7 @@ class ReacherModel(TaskModel):
 
     q_i' = limit_stop(q_i, a_i max_joint_step / dt, joint_range_i): the servo reaches the target
     clip(q + a max_joint_step, range) within one control step (env), so the step-averaged joint
-    velocity is a max_joint_step / dt, stopped at the joint limits; tip' = J(q) q'.
-    """
+    velocity is a max_joint_step / dt, stopped at the joint limits; tip' = J(q) q'."""
 
     name = "reacher"
     keypoint_names = ("base", "elbow", "tip")
@@ -416,8 +410,7 @@ class PickPlaceModel(TaskModel):
     sigma(K pen) v_z e_z), with the table's normal force per unit mass N = K_TABLE sp(pen),
     pen = table_z + h - cube_z: gravity, a stiff critically damped table contact and Coulomb
     friction (cube_friction), smoothed at |v| ~ FRICTION_EPS N / g. The table is unbounded in xy
-    (the hand box keeps the cube well inside the real one).
-    """
+    (the hand box keeps the cube well inside the real one)."""
 
     name = "pickplace"
     keypoint_names = ("hand", "cube", "pad_l", "pad_r")

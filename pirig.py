@@ -9,10 +9,8 @@ fixed goal images every epoch. What differs between the methods lives in one goa
 each (`GOAL_SPACES`): what the agent observes, how a goal is proposed, how HER's "env" relabel
 goals are drawn, and the reward.
 
-  pirig    p3-VAE (Eqs. 5-10) + Eq. (11) by Sec. 4.4's four steps: N candidates z ~ p(z);
-           P = validity of f_I^theta(z_I) under the task physics; R = reachability of that state
-           from the current one (RK4 rollout); draw ONE candidate with probability ~ P * R;
-           reward -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
+  pirig    p3-VAE (Eqs. 5-10), goals by Eq. (11) (Sec. 4.4's four steps: `pirig_goal`), reward
+           -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
   rig      beta-VAE, goals z_g ~ N(0, I), reward -||z - z_g|| (Nair et al. 2018; Eq. 4).
   skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -1; its
            exploration goals are such frames (Pong et al. 2020).
@@ -20,12 +18,10 @@ goals are drawn, and the reward.
   oracle   true states; goal and reward -||s - s_g|| on the true goal s_g = [hand, object].
 
 Metrics at the last step of each evaluation episode: object and hand distance, VAE distance
-||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
-success; beyond the paper, the share of episodes that moved the object, the "not moved" reference,
-the goal validity rate of the imagined goals (the share a valid simulator state explains, by
-render-and-compare: `render_compare`) and the VAE check (`vae_check`). Config's sampler,
-her_env_goals, w_*, stop_gradient and rig_labels switch PI-RIG's parts off one at a time (the
-ablations of run_all.py).
+||mu(x_T) - z_g||, multiworld's image distance ||x_T - x_g||_2 (pixels in [0, 1]), success; beyond
+the paper, the share of episodes that moved the object, the "not moved" reference, the goal validity
+rate of the imagined goals (`render_compare`) and the VAE check (`vae_check`). Config's sampler,
+her_env_goals, w_*, stop_gradient and rig_labels switch PI-RIG's parts off one at a time (run_all.py).
 """
 import argparse
 import csv
@@ -103,8 +99,7 @@ def seeds_of(cfg):
     judge's offsets keep its frames apart from every seed's data)."""
     s = cfg.seed
     return Seeds(run=s, data=s + 1, judge=1_000_000 + s, judge_calib=2_000_000 + s, agent=s,
-                 eval_goals=(cfg.eval_seed, s),
-                 eval_reset=cfg.eval_seed + 7919 * s)
+                 eval_goals=(cfg.eval_seed, s), eval_reset=cfg.eval_seed + 7919 * s)
 
 
 def seed_everything(seed):
@@ -284,11 +279,9 @@ def skew_weights(log_p, alpha):
 
 # --- Stage 3: one goal space per method (everything that differs between the methods) ---------
 class GoalSpace:
-    """RIG's goal space (Nair et al. 2018), the base of the latent methods.
-
-    The agent observes mu(x) of q(z|x) and is rewarded -||z - z_g|| (Eq. 4); the behaviour goal of
-    an episode and HER's "env" relabel goals are prior samples z ~ N(0, I). Subclasses change only
-    what differs for their method."""
+    """RIG's goal space (Nair et al. 2018), the base of the latent methods: the agent observes mu(x) of
+    q(z|x) and is rewarded -||z - z_g|| (Eq. 4); the behaviour goal of an episode and HER's "env" relabel
+    goals are prior samples z ~ N(0, I). Subclasses change only what differs for their method."""
 
     latent = True   # does the agent work in a VAE's latent space (else true states, and no frames)
     images = False  # does the replay buffer keep the frames (Skew-Fit re-encodes them)
@@ -375,8 +368,7 @@ class PIRIGGoals(GoalSpace):
             self.pool = np.concatenate([self.goals, *([] if self.pool is None else [self.pool])])[:self.POOL]
 
     def reward(self, achieved_goal, goal):
-        """-||z_I - z_g,I||: a goal is the physical state z_I; z_E (appearance, which no action
-        changes) is no part of it."""
+        """-||z_I - z_g,I||: a goal is the physical state z_I, not the appearance z_E (no action changes it)."""
         I = self.model.dim_I
         return super().reward(np.asarray(achieved_goal)[..., :I], np.asarray(goal)[..., :I])
 
@@ -477,8 +469,7 @@ class SkewFitGoals(GoalSpace):
 
 
 class OracleGoals(GoalSpace):
-    """Oracle: true states, given and rewarded (env.compute_reward) on the whole true goal s_g =
-    [hand, object], the visual methods' own task; the reacher's goal is its fingertip."""
+    """Oracle: true states, given and rewarded (env.compute_reward) on the whole true goal [hand, object]."""
 
     latent = False
 
@@ -732,11 +723,9 @@ def save_pairs(left, right, accepted, path, n=24, cols=4):
 # --- The pipeline -----------------------------------------------------------------------------
 def train(env_name, method, cfg=None, out_dir=None, log=print):
     """Fig. 1 for one (env, method, seed): data -> VAE -> RL with the method's goals -> evaluation.
-
     Writes to out_dir (if given): progress.csv (one row per epoch), final.json, vae.pt, agent.pt,
     imagined_goals.png, reconstructions.png. Returns the final metrics dict (cfg.epochs = 0: the
-    VAE, its pictures and its validity rate only).
-    """
+    VAE, its pictures and its validity rate only)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     cfg = cfg or Config()

@@ -142,7 +142,6 @@ def execute(runs, budget, out, workers, epochs=None):
         print(f"skipping {len(runs) - len(todo)} finished run(s)")
     shared = sorted({(e, "_shared", s) for e, m, s in todo if m != "oracle"})
     t0 = time.time()
-    # prepare first (data and judge of each env/seed), then the runs that share them
     for stage, stage_runs in (("prepare", shared), ("train", todo)):
         stage_jobs = [(stage, r, budget, out, epochs) for r in stage_runs]
         pool = None
@@ -209,8 +208,7 @@ def load_results(out):
 
 
 def plot_curves(res, env_name, path):
-    """Final object distance vs epoch (the paper's Figs. 2-4) and final hand distance, mean and
-    95% CI band per method."""
+    """Final object and hand distance vs epoch (the paper's Figs. 2-4), mean and 95% CI band per method."""
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     for ax, key, label in zip(axes, ("object_distance", "hand_distance"),
                               ("final object distance (m)", "final hand distance (m)")):
@@ -242,8 +240,7 @@ def overlaps(a, b):
 
 
 def table1(res, env_name):
-    """Table 1 of one env: a row per method, the "not moved" reference, and in words which methods
-    did not move the object."""
+    """Table 1 of one env: a row per method, the "not moved" reference, the methods that did not move the object."""
     lines = [f"### {ENV_LABEL[env_name]}", "",
              "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | moved | "
              "goal validity | paper VAE | paper Image | paper Object |", "|---" * 12 + "|"]
@@ -352,13 +349,11 @@ def report(out):
               "judge reads a state off the image, moves it to the nearest valid state, refines it by "
               "render-and-compare and accepts the image if image and render agree within tau (calibrated on "
               "real frames of each env and seed). The reconstruction column is each method's ceiling.", ""]
-    for env_name in env_names:
-        lines += validity_lines(res, env_name)
+    lines += [line for env_name in env_names for line in validity_lines(res, env_name)]
     lines += ["## VAE check: are the prior goals goals?", "", "On 500 frames no VAE trained on: the aggregate "
               "posterior's spread per latent dim (1 if it matches N(0, I)), how often each moving part shows in real "
               "frames and in decoded prior samples, and how far (median px) its reconstruction sits from it.", ""]
-    for env_name in env_names:
-        lines += vae_check_lines(res, env_name)
+    lines += [line for env_name in env_names for line in vae_check_lines(res, env_name)]
     lines += ["Imagined-goal grids (first finished seed; each goal beside the judge's render; green = accepted):", ""]
     for (env_name, method), runs in sorted(res.items()):
         if method != "oracle":
@@ -369,11 +364,9 @@ def report(out):
     if ablated:
         lines += ["", "## Ablations of PI-RIG", "", "Differences from full PI-RIG are paired by seed (same seed: "
                   "same data, evaluation goals and resets), with a 95% t-interval.", ""]
-        for env_name in ablated:
-            lines += ablation_lines(res, env_name)
+        lines += [line for env_name in ablated for line in ablation_lines(res, env_name)]
     lines += ["", "## Wall time per run (s)", "", "| env | method | mean wall s |", "|---|---|---|"]
-    for (env_name, method), runs in sorted(res.items()):
-        lines.append(f"| {env_name} | {method} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |")
+    lines += [f"| {e} | {m} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |" for (e, m), runs in sorted(res.items())]
     total = sum(f["wall_s"] for runs in res.values() for f, _ in runs)
     n_runs = sum(len(runs) for runs in res.values())
     lines += ["", f"Sum over the {n_runs} runs: {total:.0f} s ({total / 3600:.2f} h of one core each; the "

@@ -152,9 +152,7 @@ def fit_mean_image(model, images, max_frames: int = 2000):
     """Set once the mean frame of every ConvEncoder/ConvDecoder of `model` (a model retrained online keeps
     it). Why: objects cover < 1% of a frame, so at init all frames get nearly one code and a beta-VAE (even
     at beta = 0) sits on the empty table for minutes; relative to the mean frame they are all the signal."""
-    n = len(images)
-    idx = np.linspace(0, n - 1, min(n, max_frames)).astype(int)
-    x = as_image_tensor(images[idx])
+    x = as_image_tensor(images[np.linspace(0, len(images) - 1, min(len(images), max_frames)).astype(int)])
     mean = x.mean(0)  # (N, 3, 84, 84) -> (3, 84, 84)
     for m in model.modules():
         if isinstance(m, (ConvEncoder, ConvDecoder)) and not bool(m.mean_fitted):
@@ -292,11 +290,9 @@ class ConditionalVAE(ImageVAE):
         mu_z, logvar_z, mu_c, logvar_c = self.posteriors(x, x if x0 is None else as_image_tensor(x0))
         return torch.cat([mu_z, mu_c], 1), torch.cat([logvar_z, logvar_c], 1)  # (B, latent_dim)
 
-    def sample_prior(self, x0, n=None, generator=None):
-        """One latent [z ~ N(0, I), c(x0)] per context frame; n > 1 with a single x0 repeats it."""
+    def sample_prior(self, x0, generator=None):
+        """One latent [z ~ N(0, I), c(x0)] per context frame x0."""
         mu_c = self.context_dist(x0)[0]  # (B, context_dim)
-        if n is not None and mu_c.shape[0] == 1:
-            mu_c = mu_c.expand(n, -1)
         z = torch.randn(mu_c.shape[0], self.z_dim, generator=generator)
         return torch.cat([z, mu_c], 1)  # (B, z_dim + context_dim)
 
@@ -614,9 +610,7 @@ def p3vae_objective(model, batch):
     z_I = reparameterize(mu_I, logvar_I)
     phys, phys_info = physics_loss(model, z_I, mu_I, mu_I_next, a)
     loss = loss + phys
-    info = {k: v.mean().item() for k, v in terms.items()}
-    info.update(phys_info, loss=loss.item())
-    return loss, info
+    return loss, {**{k: v.mean().item() for k, v in terms.items()}, **phys_info, "loss": loss.item()}
 
 
 def build_vae(method, env_name, camera_matrix, states, dim_E=2, physics_weights=(10.0, 10.0, 10.0),
