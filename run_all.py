@@ -187,9 +187,7 @@ def mean_ci(values):
 
 
 def fmt(m, ci, digits=3):
-    if m is None:
-        return "N/A"
-    return f"{m:.{digits}f}" if ci is None else f"{m:.{digits}f} ± {ci:.{digits}f}"
+    return "N/A" if m is None else f"{m:.{digits}f}" + ("" if ci is None else f" ± {ci:.{digits}f}")
 
 
 def load_results(out):
@@ -240,7 +238,7 @@ def overlaps(a, b):
 
 
 def table1(res, env_name):
-    """Table 1 of one env: a row per method, the "not moved" reference, the methods that did not move the object."""
+    """Table 1 of one env: a row per method, the "not moved" row, the methods that left the object unmoved."""
     lines = [f"### {ENV_LABEL[env_name]}", "",
              "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | moved | "
              "goal validity | paper VAE | paper Image | paper Object |", "|---" * 12 + "|"]
@@ -249,9 +247,8 @@ def table1(res, env_name):
         finals = [f for f, _ in res.get((env_name, method), [])]
         if not finals:
             continue
-        cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in
-                (("vae_distance", 3), ("image_distance", 3), ("object_distance", 3), ("hand_distance", 3),
-                 ("success", 2), ("moved", 2))]
+        cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in zip(
+            ("vae_distance", "image_distance", "object_distance", "hand_distance", "success", "moved"), (3, 3, 3, 3, 2, 2))]
         val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f["goal_validity_rate"] for f in finals]), 2)
         paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
         lines.append(f"| {METHOD_LABEL[method]} | {len(finals)} | " + " | ".join(cols + [val] + paper) + " |")

@@ -50,8 +50,7 @@ SIGMA_X = 0.1
 # Soft-argmax temperature of the beta-VAE's / CC-VAE's ConvEncoder (scaled=True), see ConvEncoder
 KEYPOINT_TEMP = 20.0
 # beta of Eqs. (3)-(4), beta-VAE and CC-VAE: a pixel's squared error weighs 1/(2 sigma_x^2 beta) = 5 per KL
-# nat; rlkit's RIG pusher (10/128, Bernoulli over 48x48x3) about 8 per object pixel. On the pusher, beta = 3
-# left the aggregate posterior 0.8-2.4 wide per dim, beta = 10 with train_vae's KL warm-up 0.6-1.8.
+# nat; rlkit's RIG pusher (10/128, Bernoulli over 48x48x3) about 8 per object pixel.
 BETA = 10.0
 
 
