@@ -9,23 +9,19 @@ fixed goal images every epoch. What differs between the methods lives in one goa
 each (`GOAL_SPACES`): what the agent observes, how a goal is proposed, how HER's "env" relabel
 goals are drawn, and the reward.
 
-  pirig    p3-VAE (Eqs. 5-10) + Eq. (11) by Sec. 4.4's four steps: N candidates z ~ p(z);
-           P = validity of f_I^theta(z_I) under the task physics; R = reachability of that state
-           from the current one (RK4 rollout); draw ONE candidate with probability ~ P * R;
-           reward -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
+  pirig    p3-VAE (Eqs. 5-10), goals by Eq. (11) (Sec. 4.4's four steps: `pirig_goal`), reward
+           -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
   rig      beta-VAE, goals z_g ~ N(0, I), reward -||z - z_g|| (Nair et al. 2018; Eq. 4).
   skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -1; its
            exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
-  oracle   true states; goal and reward -||s - s_g|| on the true goal or its object part (oracle_goal).
+  oracle   true states; goal and reward -||s - s_g|| on the true goal s_g = [hand, object].
 
 Metrics at the last step of each evaluation episode: object and hand distance, VAE distance
-||mu(x_T) - z_g||, image distance ||x_T - x_g||_2 over the flattened [0, 1] image (multiworld's),
-success; beyond the paper, the share of episodes that moved the object, the "not moved" reference,
-the goal validity rate of the imagined goals (the share a valid simulator state explains, by
-render-and-compare: `render_compare`) and the VAE check (`vae_check`). Config's sampler,
-her_env_goals, w_*, stop_gradient and rig_labels switch PI-RIG's parts off one at a time (the
-ablations of run_all.py).
+||mu(x_T) - z_g||, multiworld's image distance ||x_T - x_g||_2 (pixels in [0, 1]), success; beyond
+the paper, the share of episodes that moved the object, the "not moved" reference, the goal validity
+rate of the imagined goals (`render_compare`) and the VAE check (`vae_check`). Config's sampler,
+her_env_goals, w_*, stop_gradient and rig_labels switch PI-RIG's parts off one at a time (run_all.py).
 """
 import argparse
 import csv
@@ -81,7 +77,6 @@ class Config:
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate (0: no judge)")
     judge_frames: int = arg(2000, "exploration frames of the validity judge's own (the same at every budget)")
     regressor_epochs: int = arg(8, "passes of the validity judge's state regressor over its frames")
-    oracle_goal: str = arg("state", "the Oracle's goal: the whole 'state' (hand + object) or its 'object' part")
     seed: int = arg(0, "seed of the run; every other seed derives from it (seeds_of)")
     cache_dir: str = arg("", "folder caching the per-(env, seed) data and judge ('' = no cache)")
     td3: TD3Config = dataclasses.field(default_factory=TD3Config, metadata=dict(help="the agent (agent.py)"))
@@ -104,8 +99,7 @@ def seeds_of(cfg):
     judge's offsets keep its frames apart from every seed's data)."""
     s = cfg.seed
     return Seeds(run=s, data=s + 1, judge=1_000_000 + s, judge_calib=2_000_000 + s, agent=s,
-                 eval_goals=(cfg.eval_seed, s),
-                 eval_reset=cfg.eval_seed + 7919 * s)
+                 eval_goals=(cfg.eval_seed, s), eval_reset=cfg.eval_seed + 7919 * s)
 
 
 def seed_everything(seed):
@@ -116,18 +110,19 @@ def seed_everything(seed):
 
 # --- Plumbing: atomic files (an interrupted run never leaves a half-written result) -----------
 def write_atomic(path, data):
-    """Write bytes or str to path through a temporary file and a rename."""
+    """Write bytes, str or what data(file) writes (a callable) to path through a temporary file and a rename."""
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "wb") as f:
-        f.write(data.encode() if isinstance(data, str) else data)
+        if callable(data):
+            data(f)
+        else:
+            f.write(data.encode() if isinstance(data, str) else data)
     os.replace(tmp, path)
 
 
 def save_torch_atomic(obj, path):
     """torch.save of plain tensors, numbers and dicts (loadable with weights_only=True), atomically."""
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    write_atomic(path, buf.getvalue())
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 def write_csv_atomic(path, rows):
@@ -158,9 +153,7 @@ def collect_dataset(env, cfg):
                             physics.PHYSICS[env.name].act)
 
     def save(d, p):
-        buf = io.BytesIO()
-        np.savez(buf, **d)
-        write_atomic(p, buf.getvalue())
+        write_atomic(p, lambda f: np.savez(f, **d))
 
     def load(p):
         with np.load(p) as z:
@@ -286,11 +279,9 @@ def skew_weights(log_p, alpha):
 
 # --- Stage 3: one goal space per method (everything that differs between the methods) ---------
 class GoalSpace:
-    """RIG's goal space (Nair et al. 2018), the base of the latent methods.
-
-    The agent observes mu(x) of q(z|x) and is rewarded -||z - z_g|| (Eq. 4); the behaviour goal of
-    an episode and HER's "env" relabel goals are prior samples z ~ N(0, I). Subclasses change only
-    what differs for their method."""
+    """RIG's goal space (Nair et al. 2018), the base of the latent methods: the agent observes mu(x) of
+    q(z|x) and is rewarded -||z - z_g|| (Eq. 4); the behaviour goal of an episode and HER's "env" relabel
+    goals are prior samples z ~ N(0, I). Subclasses change only what differs for their method."""
 
     latent = True   # does the agent work in a VAE's latent space (else true states, and no frames)
     images = False  # does the replay buffer keep the frames (Skew-Fit re-encodes them)
@@ -377,8 +368,7 @@ class PIRIGGoals(GoalSpace):
             self.pool = np.concatenate([self.goals, *([] if self.pool is None else [self.pool])])[:self.POOL]
 
     def reward(self, achieved_goal, goal):
-        """-||z_I - z_g,I||: a goal is the physical state z_I; z_E (appearance, which no action
-        changes) is no part of it."""
+        """-||z_I - z_g,I||: a goal is the physical state z_I, not the appearance z_E (no action changes it)."""
         I = self.model.dim_I
         return super().reward(np.asarray(achieved_goal)[..., :I], np.asarray(goal)[..., :I])
 
@@ -479,37 +469,32 @@ class SkewFitGoals(GoalSpace):
 
 
 class OracleGoals(GoalSpace):
-    """Oracle: true states. Config.oracle_goal picks the part of the true goal it is given and
-    rewarded on (env.compute_reward): "state", s_g = [hand, object], the visual methods' own task, or
-    "object", env.object_index only (what Table 1 scores); the reacher's goal is its object either way."""
+    """Oracle: true states, given and rewarded (env.compute_reward) on the whole true goal [hand, object]."""
 
     latent = False
 
     def __init__(self, env, model, cfg, rng, generator):
         super().__init__(env, model, cfg, rng, generator)
-        if cfg.oracle_goal not in ("object", "state"):
-            raise ValueError(f"oracle_goal must be 'object' or 'state', got {cfg.oracle_goal!r}")
-        self.gi = env.object_index if cfg.oracle_goal == "object" else np.arange(env.goal_dim)
-        self.obs_dim, self.goal_dim = env.state_dim, len(self.gi)
-        self.pool = np.stack([env.sample_goal(rng)[self.gi] for _ in range(10_000)]).astype(np.float32)
+        self.obs_dim, self.goal_dim = env.state_dim, env.goal_dim
+        self.pool = np.stack([env.sample_goal(rng) for _ in range(10_000)]).astype(np.float32)
 
     def observe(self, obs, x0):
         return obs["state"]
 
     def achieved(self, obs, observation):
-        return obs["achieved_goal"][self.gi]
+        return obs["achieved_goal"]
 
     def reward(self, achieved_goal, goal):
         return self.env.compute_reward(achieved_goal, goal)
 
     def episode_goal(self, k, obs):
-        return obs["desired_goal"][self.gi]
+        return obs["desired_goal"]
 
     def env_goals(self, n, rng):
         return self.pool[rng.integers(len(self.pool), size=n)]
 
     def eval_goal(self, obs, x_goal, x0):
-        return obs["desired_goal"][self.gi]
+        return obs["desired_goal"]
 
 
 GOAL_SPACES = dict(pirig=PIRIGGoals, rig=GoalSpace, skewfit=SkewFitGoals, ccrig=CCRIGGoals, oracle=OracleGoals)
@@ -731,19 +716,16 @@ def save_pairs(left, right, accepted, path, n=24, cols=4):
             im = np.asarray(im)
             tiles[k, 3:87, x0:x0 + 84] = im / 255.0 if im.dtype == np.uint8 else im.transpose(1, 2, 0)
     rows = tiles.reshape(-1, cols, 90, 174, 3).transpose(0, 2, 1, 3, 4)  # (R, 90, C, 174, 3)
-    buf = io.BytesIO()
-    Image.fromarray((rows.reshape(rows.shape[0] * 90, cols * 174, 3) * 255 + 0.5).astype(np.uint8)).save(buf, "png")
-    write_atomic(path, buf.getvalue())
+    image = Image.fromarray((rows.reshape(rows.shape[0] * 90, cols * 174, 3) * 255 + 0.5).astype(np.uint8))
+    write_atomic(path, lambda f: image.save(f, "png"))
 
 
 # --- The pipeline -----------------------------------------------------------------------------
 def train(env_name, method, cfg=None, out_dir=None, log=print):
     """Fig. 1 for one (env, method, seed): data -> VAE -> RL with the method's goals -> evaluation.
-
     Writes to out_dir (if given): progress.csv (one row per epoch), final.json, vae.pt, agent.pt,
     imagined_goals.png, reconstructions.png. Returns the final metrics dict (cfg.epochs = 0: the
-    VAE, its pictures and its validity rate only).
-    """
+    VAE, its pictures and its validity rate only)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     cfg = cfg or Config()

@@ -17,7 +17,7 @@ and the figures. This module contains no algorithm code: it calls pirig.train.
 import argparse
 import csv
 import dataclasses
-import io
+import glob
 import json
 import math
 import multiprocessing as mp
@@ -128,8 +128,7 @@ def _worker(job):
     with open(os.path.join(d, "log.txt"), "w") as logf:
         def log(s):
             print(s, flush=True)
-            logf.write(s + "\n")
-            logf.flush()
+            print(s, file=logf, flush=True)
         t0 = time.time()
         method, overrides = variant(name)
         pirig.train(env_name, method, dataclasses.replace(cfg, **overrides), d, log=log)
@@ -139,17 +138,12 @@ def _worker(job):
 def execute(runs, budget, out, workers, epochs=None):
     """Prepare the shared data of each (env, seed), then every unfinished run, on `workers` processes."""
     todo = [r for r in runs if not os.path.exists(os.path.join(run_dir(out, *r), "final.json"))]
-    skipped = len(runs) - len(todo)
-    if skipped:
-        print(f"skipping {skipped} finished run(s)")
-    if not todo:
-        return
+    if len(todo) < len(runs):
+        print(f"skipping {len(runs) - len(todo)} finished run(s)")
     shared = sorted({(e, "_shared", s) for e, m, s in todo if m != "oracle"})
-    jobs = [("prepare", r, budget, out, epochs) for r in shared] + [("train", r, budget, out, epochs) for r in todo]
     t0 = time.time()
-    # prepare first (data and judge of each env/seed), then the runs that share them
-    for stage in ("prepare", "train"):
-        stage_jobs = [j for j in jobs if j[0] == stage]
+    for stage, stage_runs in (("prepare", shared), ("train", todo)):
+        stage_jobs = [(stage, r, budget, out, epochs) for r in stage_runs]
         pool = None
         if workers == 1 or len(stage_jobs) <= 1:  # in this process: simplest to debug
             results = map(_worker, stage_jobs)
@@ -193,9 +187,7 @@ def mean_ci(values):
 
 
 def fmt(m, ci, digits=3):
-    if m is None:
-        return "N/A"
-    return f"{m:.{digits}f}" if ci is None else f"{m:.{digits}f} ± {ci:.{digits}f}"
+    return "N/A" if m is None else f"{m:.{digits}f}" + ("" if ci is None else f" ± {ci:.{digits}f}")
 
 
 def load_results(out):
@@ -203,24 +195,18 @@ def load_results(out):
     res = {}
     for env_name in envs.ENVS:
         for method in (*pirig.METHODS, *ABLATIONS):
-            d = os.path.join(out, env_name, method)
-            if not os.path.isdir(d):
-                continue
-            for s in sorted(os.listdir(d)):
-                f = os.path.join(d, s, "final.json")
-                if not os.path.exists(f):
-                    continue
+            pattern = os.path.join(glob.escape(os.path.join(out, env_name, method)), "*", "final.json")
+            for f in sorted(glob.glob(pattern)):
                 with open(f) as fh:
                     final = json.load(fh)
-                with open(os.path.join(d, s, "progress.csv")) as fh:
+                with open(os.path.join(os.path.dirname(f), "progress.csv")) as fh:
                     rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(fh)]
                 res.setdefault((env_name, method), []).append((final, rows))
     return res
 
 
 def plot_curves(res, env_name, path):
-    """Final object distance vs epoch (the paper's Figs. 2-4) and final hand distance, mean and
-    95% CI band per method."""
+    """Final object and hand distance vs epoch (the paper's Figs. 2-4), mean and 95% CI band per method."""
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     for ax, key, label in zip(axes, ("object_distance", "hand_distance"),
                               ("final object distance (m)", "final hand distance (m)")):
@@ -242,10 +228,8 @@ def plot_curves(res, env_name, path):
     axes[1].set_title("hand")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()  # written atomically
-    fig.savefig(buf, format="png", dpi=110)
+    pirig.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
-    pirig.write_atomic(path, buf.getvalue())
 
 
 def overlaps(a, b):
@@ -254,8 +238,7 @@ def overlaps(a, b):
 
 
 def table1(res, env_name):
-    """Table 1 of one env: a row per method, the "not moved" reference, and in words which methods
-    did not move the object."""
+    """Table 1 of one env: a row per method, the "not moved" row, the methods that left the object unmoved."""
     lines = [f"### {ENV_LABEL[env_name]}", "",
              "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | moved | "
              "goal validity | paper VAE | paper Image | paper Object |", "|---" * 12 + "|"]
@@ -264,9 +247,8 @@ def table1(res, env_name):
         finals = [f for f, _ in res.get((env_name, method), [])]
         if not finals:
             continue
-        cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in
-                (("vae_distance", 3), ("image_distance", 3), ("object_distance", 3), ("hand_distance", 3),
-                 ("success", 2), ("moved", 2))]
+        cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in zip(
+            ("vae_distance", "image_distance", "object_distance", "hand_distance", "success", "moved"), (3, 3, 3, 3, 2, 2))]
         val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f["goal_validity_rate"] for f in finals]), 2)
         paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
         lines.append(f"| {METHOD_LABEL[method]} | {len(finals)} | " + " | ".join(cols + [val] + paper) + " |")
@@ -278,8 +260,8 @@ def table1(res, env_name):
     if ref:
         lines.append(f"| *not moved* (object left at its start) | {len(ref)} | | | "
                      f"{fmt(*mean_ci(list(ref.values())))} | | | 0.00 | | | | |")
-    epochs = sorted({len(rows) for _, rows in sum((res[k] for k in res if k[0] == env_name), [])})
-    steps = sorted({int(f["env_steps"]) for f, _ in sum((res[k] for k in res if k[0] == env_name), [])})
+    runs = [run for (e, _), env_runs in res.items() if e == env_name for run in env_runs]
+    epochs, steps = sorted({len(rows) for _, rows in runs}), sorted({int(f["env_steps"]) for f, _ in runs})
     lines += ["", f"Epochs per run: {epochs}; env steps per run: {steps}. 'moved': share of evaluation "
               "episodes whose object ended more than 1 cm from its start."]
     if words:
@@ -364,13 +346,11 @@ def report(out):
               "judge reads a state off the image, moves it to the nearest valid state, refines it by "
               "render-and-compare and accepts the image if image and render agree within tau (calibrated on "
               "real frames of each env and seed). The reconstruction column is each method's ceiling.", ""]
-    for env_name in env_names:
-        lines += validity_lines(res, env_name)
+    lines += [line for env_name in env_names for line in validity_lines(res, env_name)]
     lines += ["## VAE check: are the prior goals goals?", "", "On 500 frames no VAE trained on: the aggregate "
               "posterior's spread per latent dim (1 if it matches N(0, I)), how often each moving part shows in real "
               "frames and in decoded prior samples, and how far (median px) its reconstruction sits from it.", ""]
-    for env_name in env_names:
-        lines += vae_check_lines(res, env_name)
+    lines += [line for env_name in env_names for line in vae_check_lines(res, env_name)]
     lines += ["Imagined-goal grids (first finished seed; each goal beside the judge's render; green = accepted):", ""]
     for (env_name, method), runs in sorted(res.items()):
         if method != "oracle":
@@ -381,11 +361,9 @@ def report(out):
     if ablated:
         lines += ["", "## Ablations of PI-RIG", "", "Differences from full PI-RIG are paired by seed (same seed: "
                   "same data, evaluation goals and resets), with a 95% t-interval.", ""]
-        for env_name in ablated:
-            lines += ablation_lines(res, env_name)
+        lines += [line for env_name in ablated for line in ablation_lines(res, env_name)]
     lines += ["", "## Wall time per run (s)", "", "| env | method | mean wall s |", "|---|---|---|"]
-    for (env_name, method), runs in sorted(res.items()):
-        lines.append(f"| {env_name} | {method} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |")
+    lines += [f"| {e} | {m} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |" for (e, m), runs in sorted(res.items())]
     total = sum(f["wall_s"] for runs in res.values() for f, _ in runs)
     n_runs = sum(len(runs) for runs in res.values())
     lines += ["", f"Sum over the {n_runs} runs: {total:.0f} s ({total / 3600:.2f} h of one core each; the "
