@@ -12,7 +12,7 @@ goals are drawn, and the reward.
   pirig    p3-VAE (Eqs. 5-10), goals by Eq. (11) (Sec. 4.4's four steps: `pirig_goal`), reward
            -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
   rig      beta-VAE, goals z_g ~ N(0, I), reward -||z - z_g|| (Nair et al. 2018; Eq. 4).
-  skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -1; its
+  skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -0.25; its
            exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
   oracle   true states; goal and reward -||s - s_g|| on the true goal s_g = [hand, object].
