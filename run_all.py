@@ -55,8 +55,9 @@ BUDGETS = {
     "quick": dict(n_collect=1000, vae_epochs=2, beta_vae_epochs=2, epochs=3, steps_per_epoch=250, eval_goals=5,
                   validity_goals=200, skew_retrain_every=2, skew_retrain_steps=20,
                   skew_pool=200, n_candidates=50, td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
-    # every comparison at a few hours' scale (3 envs x 5 methods x 3 seeds on 2 workers)
-    "medium": dict(n_collect=5000, vae_epochs=6, beta_vae_epochs=24, epochs=10),
+    # every comparison at a few hours' scale (3 envs x 5 methods x 3 seeds on 2 workers); the beta-VAE
+    # keeps its 48 epochs: at 24 on these 5k pusher frames no reconstruction shows the hand
+    "medium": dict(n_collect=5000, vae_epochs=6, epochs=10),
     # pirig.Config's defaults, with 80 RL epochs (80k env steps: the Oracle has converged on all
     # three envs by then) and 8 p3-VAE epochs (the beta-VAE's 48 are its default)
     "default": dict(epochs=80, vae_epochs=8),
