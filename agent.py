@@ -1,10 +1,9 @@
 """Goal-conditioned TD3 with a HER replay buffer: the learner every PI-RIG method shares.
 
-Implements the goal-conditioned Q-learning of the paper's Section 3.1: the Bellman error L_Q of Eq. (2),
-with TD3's clipped double-Q target standing in for the max over a'. The actor and the twin critics take
-[observation, goal], true states (Oracle) or VAE latents (RIG, Skew-Fit, CC-RIG, PI-RIG); the caller
-passes the reward function and the "env" goal sampler to the buffer, so this module does not know
-which method it serves.
+Implements the goal-conditioned Q-learning of the paper's Section 3.1: the Bellman error L_Q of Eq. (2), with TD3's
+clipped double-Q target standing in for the max over a'. The actor and the twin critics take [observation, goal], true
+states (Oracle) or VAE latents (RIG, Skew-Fit, CC-RIG, PI-RIG); the caller passes the reward function and the "env" goal
+sampler to the buffer, so this module does not know which method it serves.
 
 References
 - TD3: S. Fujimoto, H. van Hoof, D. Meger, "Addressing Function Approximation Error in
@@ -100,11 +99,10 @@ class Critic(nn.Module):
 
 
 class Normalizer(nn.Module):
-    """Running mean/std of a vector input; x -> clip((x - mean) / std, +-clip), as HER's o_norm / g_norm
-    (std floored at eps = 1e-2). TD3.update feeds it every training batch (the relabelled distribution);
-    `act` uses the same statistics. HER clips at 5 std, we at 100: with a fixed nominal reset an object
-    coordinate's std is first only the reset noise (pusher puck: ~6 mm), so a 5-std clip would hide from
-    the critic every push beyond ~3 cm until many are stored."""
+    """Running mean/std of a vector input; x -> clip((x - mean) / std, +-clip), as HER's o_norm / g_norm (std floored at
+    eps = 1e-2). TD3.update feeds it every training batch (the relabelled distribution); `act` uses the same statistics.
+    HER clips at 5 std, we at 100: with a fixed nominal reset an object coordinate's std is first only the reset noise
+    (pusher puck: ~6 mm), so a 5-std clip would hide from the critic every push beyond ~3 cm until many are stored."""
 
     def __init__(self, dim, clip=100.0, eps=1e-2):
         super().__init__()
@@ -149,9 +147,8 @@ def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_no
 
 
 def critic_loss(batch, q1, q2, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None):
-    """L_Q of Eq. (2) for both critics: mean (Q_i(s, a, g) - backup)^2, i = 1, 2 (TD3). `batch`
-    holds torch tensors obs (B, O), goal (B, G), action (B, A), reward (B,), next_obs (B, O),
-    done (B,), already normalised. Returns (loss, info) with the backup."""
+    """L_Q of Eq. (2): mean (Q_i(s, a, g) - backup)^2, i = 1, 2 (TD3). `batch` holds tensors obs (B, O), goal (B, G),
+    action (B, A), reward (B,), next_obs (B, O), done (B,), already normalised. Returns (loss, info) with the backup."""
     x = torch.cat([batch["obs"], batch["goal"]], dim=-1)            # (B, O+G)
     next_x = torch.cat([batch["next_obs"], batch["goal"]], dim=-1)  # (B, O+G)
     backup = td3_backup(next_x, batch["reward"], batch["done"], pi_targ, q1_targ, q2_targ,
@@ -254,15 +251,14 @@ class TD3:
 class HERBuffer:
     """Replay of whole episodes with hindsight goal relabelling (HER; rlkit's RIG buffer).
 
-    A sampled transition (s_t, a_t, s_{t+1}) gets its goal from one of three sources, with
-    probabilities `fractions` = (rollout, env, future): the episode's own goal at step t; a fresh
-    goal from `env_goal_sampler(n, rng)` (the method's goal distribution); or the achieved goal of a
-    uniformly drawn later step t' in [t+1, T] of the same episode. Without a sampler the env share is
-    dropped and the other two renormalised, e.g. (0.1, 0.5, 0.4) -> (0.2, 0, 0.8), HER's future
-    strategy with k = 4. The reward is ALWAYS recomputed, reward_fn(achieved_goal_{t+1}, goal); `done`
-    is the stored true terminal of step t. Capacity is in transitions, stored as (capacity // horizon)
-    episode slots used as a ring. With `image_shape`, one uint8 image per observation is kept (Skew-Fit):
-    `images[e, t]` is the frame encoded as `obs[e, t]`; `frame_index()` lists the stored (e, t)."""
+    A sampled transition (s_t, a_t, s_{t+1}) gets its goal from one of three sources, with probabilities
+    `fractions` = (rollout, env, future): the episode's own goal at step t; a fresh goal from `env_goal_sampler(n, rng)`
+    (the method's goal distribution); or the achieved goal of a uniformly drawn later step t' in [t+1, T] of the same
+    episode. Without a sampler the env share is dropped and the other two renormalised, e.g.
+    (0.1, 0.5, 0.4) -> (0.2, 0, 0.8), HER's future strategy with k = 4. The reward is ALWAYS recomputed,
+    reward_fn(achieved_goal_{t+1}, goal); `done` is the stored true terminal of step t. Capacity is in transitions,
+    stored as (capacity // horizon) episode slots used as a ring. With `image_shape`, one uint8 image per observation is
+    kept (Skew-Fit): `images[e, t]` is the frame encoded as `obs[e, t]`; `frame_index()` lists the stored (e, t)."""
 
     def __init__(self, obs_dim, goal_dim, action_dim, horizon, capacity, reward_fn,
                  env_goal_sampler=None, fractions=(0.1, 0.5, 0.4), image_shape=None):

@@ -1,19 +1,17 @@
 """Visual goal-conditioned MuJoCo environments for PI-RIG: reacher, pusher, pickplace.
 
-The paper's three tasks (Visual Reacher, Visual Pusher, Visual Pick-and-Place) as MJCF scenes,
-each with one fixed camera rendered off-screen by `mujoco.Renderer` to 84x84 uint8 images, behind a
-Gymnasium-style goal-env API (`make`, reset, step, compute_reward); with the exact validity of a
-state (`violations`, `is_valid`), the world->pixel `camera_matrix` (the p3-VAE's physics layer) and
-the exploration data (`collect`, partly driven by physics.py's scripted controller, passed in so that
-this module needs no torch). Every scene constant is typed once, in `SCENE`.
+The paper's three tasks (Visual Reacher, Visual Pusher, Visual Pick-and-Place) as MJCF scenes, each with one fixed
+camera rendered off-screen by `mujoco.Renderer` to 84x84 uint8 images, behind a Gymnasium-style goal-env API (`make`,
+reset, step, compute_reward); with the exact validity of a state (`violations`, `is_valid`), the world->pixel
+`camera_matrix` (the p3-VAE's physics layer) and the exploration data (`collect`, partly driven by physics.py's scripted
+controller, passed in so that this module needs no torch). Every scene constant is typed once, in `SCENE`.
 
 Control (all envs): each control step (dt = 0.04 s) sets the servo targets from the CURRENT state,
-target = clip(position + a * step, box) (reacher: joint angles; pusher: hand xy; pickplace: hand
-xyz and the finger opening), held for the frame_skip simulation steps. The servos are critically
-damped position actuators that settle within the step, so the dynamics are Markov in the
-positions-only state. The puck is quasi-static (viscous damping + Coulomb friction on its slide
-joints, frictionless hand contact); the cube is dynamic (gravity, friction, falls when released).
-Grasping is plain MuJoCo contact with friction (elliptic cone), no welds.
+target = clip(position + a * step, box) (reacher: joint angles; pusher: hand xy; pickplace: hand xyz and the finger
+opening), held for the frame_skip simulation steps. The servos are critically damped position actuators that settle
+within the step, so the dynamics are Markov in the positions-only state. The puck is quasi-static (viscous
+damping + Coulomb friction on its slide joints, frictionless hand contact); the cube is dynamic (gravity, friction,
+falls when released). Grasping is plain MuJoCo contact with friction (elliptic cone), no welds.
 
 References (numbers only, no code):
 - The paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
@@ -184,10 +182,9 @@ def _walls(s, name, half_z, attrs):
 
 # Base class ---------------------------------------------------------------------------------------
 class GoalEnv:
-    """Gymnasium-style goal env on one MuJoCo scene, rendered to 84x84 uint8 by one mujoco.Renderer
-    of the fixed camera "cam" (created on the first frame, freed by close()). Subclasses define the
-    scene (`_xml`: MJCF, every number from SCENE), the servo box (`_servo_limits`), validity, goals,
-    and, where qpos is not simply the state, the state <-> qpos maps."""
+    """Gymnasium-style goal env on one MuJoCo scene, rendered by one mujoco.Renderer of the fixed camera "cam" (made on
+    the first frame, freed by close()). Subclasses define the scene (`_xml`: MJCF, numbers from SCENE), the servo box
+    (`_servo_limits`), validity, goals and, where qpos is not the state, the state <-> qpos maps."""
 
     name = None
 
@@ -212,10 +209,9 @@ class GoalEnv:
 
     # -- servos --------------------------------------------------------------------------------
     def _tune_servos(self):
-        """Critically damped position servos: kp = m w^2, kv = 2 m w, m = the effective inertia at
-        the nominal state: M_jj for a joint actuator (the other servos hold their joints), 1 / (g^T
-        M^-1 g) for the gripper's tendon with moment arm g. With w * dt >= 6 a servo settles to ~2%
-        of its step within one control step."""
+        """Critically damped position servos: kp = m w^2, kv = 2 m w, m = the effective inertia at the nominal state:
+        M_jj for a joint actuator (the other servos hold their joints), 1 / (g^T M^-1 g) for the gripper's tendon with
+        moment arm g. With w * dt >= 6 a servo settles to ~2% of its step within one control step."""
         m, d, w = self.model, self.data, self.scene["servo_omega"]
         mujoco.mj_forward(m, d)
         M, G = np.zeros((m.nv, m.nv)), np.zeros((m.nu, m.nv))
@@ -381,9 +377,8 @@ class GoalEnv:
         return bool(ok) if np.ndim(ok) == 0 else ok
 
     def nearest_valid(self, states):
-        """(N, S) states -> (N, S) valid states near them (the validity judge's projection): joints
-        into their limits and the tip by FK; hand and puck on the table and apart; the cube resting
-        on the table or held by closed pads, whichever is nearer."""
+        """(N, S) states -> valid states near them (the validity judge's projection): joints into their limits, the
+        tip by FK; hand and puck on the table and apart; the cube on the table or held by closed pads (the nearer)."""
         return self._nearest_valid(np.atleast_2d(np.asarray(states, np.float64))).astype(np.float32)
 
     def goal_to_state(self, goal):
@@ -793,8 +788,7 @@ def make(name):
 
 # Exploration data (consecutive transitions) for the VAEs and the physics losses -----------------
 def _exploration_start(env, rng):
-    """A random valid configuration; half of the time with the hand placed next to the object so
-    that random actions produce contact (pushes, grasps)."""
+    """A random valid state; half of the time the hand is next to the object, so that random actions push or grasp."""
     state, s = env.sample_state(rng), env.scene
     if env.name == "pusher" and rng.random() < 0.5:
         ang, gap = rng.uniform(0, 2 * np.pi), s["hand_radius"] + s["puck_radius"] + rng.uniform(0.003, 0.03)
@@ -812,12 +806,11 @@ def _exploration_start(env, rng):
 
 
 def collect(env, n, rng, expert, reset_every=100, log=print):
-    """n consecutive transitions of exploration, resetting to a random valid state (`sample_state`,
-    hand sometimes next to the object) every reset_every steps. Half of the segments act at random
-    (sticky uniform actions), half follow the scripted `expert(state, goal_state) -> action`
-    (physics.TaskModel.act) toward random goals with Gaussian noise (pickplace: with random gripper
-    flips, which drop a carried cube). It drives env's own simulator, so call env.reset() before
-    running episodes afterwards. Returns numpy arrays: image, next_image (n, 84, 84, 3) uint8; state,
+    """n consecutive transitions of exploration, resetting to a random valid state (`sample_state`, hand sometimes next
+    to the object) every reset_every steps. Half of the segments act at random (sticky uniform actions), half follow the
+    scripted `expert(state, goal_state) -> action` (physics.TaskModel.act) toward random goals with Gaussian noise
+    (pickplace: with random gripper flips, which drop a carried cube). It drives env's own simulator, so call
+    env.reset() before running episodes afterwards. Returns numpy arrays: image, next_image (n, 84, 84, 3) uint8; state,
     next_state, velocity, next_velocity (n, S) and action (n, A) float32; episode_start (n,) bool."""
     S, A, H = env.state_dim, env.action_dim, IMAGE_SIZE
     spec = {"image": ((H, H, 3), np.uint8), "state": ((S,), np.float32), "velocity": ((S,), np.float32)}

@@ -1,13 +1,12 @@
 """Physics models of PI-RIG's tasks: classical RK4 and one smooth ODE per task.
 
-Implements the physics side of the paper's enhanced p^3-VAE (Sections 4.2, 4.4-4.5): the
-functional F of Eq. (5) (an RK4 rollout of the task ODE y' = f(y, a)), the key points the
-non-trainable physics layer renders, the validity P(z_g) and reachability R(z_g | s_t) of Eq. (11)
-(Sec. 4.4's sampling steps), the physics loss terms of Algorithm 1, line 7 (constraint violations,
-ODE consistency, the energy bounds of Sec. 4.3; vae.physics_loss weighs them), and one scripted
-controller per task (R's rollout policy and the exploration expert). Every scene constant is read
-from `envs.SCENE`. Contact and limit switches are sigmoids / softplus of stated sharpness, so every
-right-hand side is C^1 and the losses have gradients through contact onsets and limits.
+Implements the physics side of the paper's enhanced p^3-VAE (Sections 4.2, 4.4-4.5): the functional F of Eq. (5) (an RK4
+rollout of the task ODE y' = f(y, a)), the key points the non-trainable physics layer renders, the validity P(z_g) and
+reachability R(z_g | s_t) of Eq. (11) (Sec. 4.4's sampling steps), the physics loss terms of Algorithm 1, line 7
+(constraint violations, ODE consistency, the energy bounds of Sec. 4.3; vae.physics_loss weighs them), and one scripted
+controller per task (R's rollout policy and the exploration expert). Every scene constant is read from `envs.SCENE`.
+Contact and limit switches are sigmoids / softplus of stated sharpness, so every right-hand side is C^1 and the losses
+have gradients through contact onsets and limits.
 
 References
 - The paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
@@ -95,12 +94,11 @@ def box_overlap(c1, h1, c2, h2):
 
 
 def limit_stop(q, v, lo, hi, k):
-    """Velocity v of a coordinate q, stopped smoothly at the limits lo <= q <= hi (C^1 in q, v).
-    v = sp(v) - sp(-v) exactly (sp = softplus); the outward part is gated by a sigmoid of the
-    distance to the limit: q' = sp(v) sigma(k (hi - q) - c) - sp(-v) sigma(k (q - lo) - c),
-    c = LIMIT_OFFSET. Far from the limits q' = v; inward motion stays free. Pushing on a limit
-    for one control step overshoots it by ln(1 + k |v| dt e^-c) / k (0.7 mm for the hand box);
-    resting on a limit (v = 0) the state drifts inward at < log2 / BETA_STOP (0.03 mm per step)."""
+    """Velocity v of a coordinate q, stopped smoothly at the limits lo <= q <= hi (C^1 in q, v). v = sp(v) - sp(-v)
+    exactly (sp = softplus); the outward part is gated by a sigmoid of the distance to the limit:
+    q' = sp(v) sigma(k (hi - q) - c) - sp(-v) sigma(k (q - lo) - c), c = LIMIT_OFFSET. Far from the limits q' = v;
+    inward motion stays free. Pushing on a limit for one control step overshoots it by ln(1 + k |v| dt e^-c) / k
+    (0.7 mm for the hand box); at rest on a limit (v = 0) q drifts inward at < log2 / BETA_STOP (0.03 mm/step)."""
     c = LIMIT_OFFSET
     return (softplus(v, BETA_STOP) * torch.sigmoid(k * (hi - q) - c)
             - softplus(-v, BETA_STOP) * torch.sigmoid(k * (q - lo) - c))
@@ -108,11 +106,10 @@ def limit_stop(q, v, lo, hi, k):
 
 # ------------------------------------------------------------------ base model
 class TaskModel:
-    """One task's physics (Sec. 4.5): state layout, smooth ODE, key points, violations, P and R.
-    y has `ode_dim` components: the env's state layout first (`y[..., :state_dim]`), internal
-    variables a single frame does not show (pickplace: the cube's velocity) after them. z_I holds
-    the state components `z_index` (all of them, except the reacher's: its joint angles, the tip
-    following by forward kinematics); to_ode completes a z_I-sized state."""
+    """One task's physics (Sec. 4.5): state layout, smooth ODE, key points, violations, P and R. y has `ode_dim`
+    components: the env's state layout first (`y[..., :state_dim]`), internal variables a single frame does not show
+    (pickplace: the cube's velocity) after them. z_I holds the state components `z_index` (all of them, except the
+    reacher's: its joint angles, the tip following by forward kinematics); to_ode completes a z_I-sized state."""
 
     name = None
     keypoint_names = ()
@@ -188,10 +185,9 @@ class TaskModel:
             return self.controller(self.to_ode(y), self.to_ode(g))[0].numpy().astype(np.float64)
 
     def reachability(self, y_goal, y_now, horizon=None):
-        """R(z_g | s_t) of Eq. (11) / Sec. 4.4 step 3, in [0, 1]: the task model rolled out from y_now
-        for `horizon` control steps (default: the episode length) under the greedy controller, its
-        final distance d over the goal components scored exp(-d^2 / sigma_reach^2); no gradients (a
-        sampling score). y_goal (B, D); y_now (B, D), or (D,) / (1, D) against B candidate goals."""
+        """R(z_g | s_t) of Eq. (11) / Sec. 4.4 step 3, in [0, 1]: the model rolled out from y_now for `horizon` control
+        steps (default: the episode's) under the greedy controller, its final distance d over the goal components scored
+        exp(-d^2 / sigma_reach^2); no gradients. y_goal (B, D); y_now (B, D), or (D,) / (1, D) against B goals."""
         horizon = self.horizon if horizon is None else horizon
         with torch.no_grad():
             y_goal, y = self.to_ode(y_goal), self.to_ode(y_now.reshape(-1, y_now.shape[-1]))
@@ -225,8 +221,7 @@ class ReacherModel(TaskModel):
         l1, l2 = self.scene["link_lengths"]
         self.substeps = 2 * SUBSTEPS  # K_JOINT * v_max / 4 * h = 2.3 < 2.8 at h = 2.5 ms
         self.z_index = [0, 1]
-        self.weights = {"shoulder_range": W_LENGTH * (l1 + l2), "elbow_range": W_LENGTH * l2,
-                        "tip_fk": W_LENGTH}
+        self.weights = {"shoulder_range": W_LENGTH * (l1 + l2), "elbow_range": W_LENGTH * l2, "tip_fk": W_LENGTH}
 
     def fk(self, q):
         """q (B, 2) -> elbow (B, 2), tip (B, 2) in world xy (the env's Reacher.fk)."""
@@ -304,10 +299,9 @@ class PusherModel(TaskModel):
     v_h = limit_stop(hand, a hand_step / dt, hand box)   (servo reaches its target in one step)
     puck' = limit_stop(puck, c(pen) [sp(v_h . n) + K_PEN hinge(pen)] n, wall box), with
     n = (puck - hand) / |puck - hand|, pen = r_hand + r_puck - |puck - hand| and the contact gate
-    c = sigmoid(K_PUSH pen); hand' = v_h - c sp((v_h - puck') . n) n (a puck pinned at a wall
-    stops the hand). Quasi-static (Mason 1986): the hand-puck contact is frictionless (env: condim 1),
-    so the puck takes the hand's normal velocity; friction and damping stop it within a control step,
-    so no momentum is carried (see energy_loss)."""
+    c = sigmoid(K_PUSH pen); hand' = v_h - c sp((v_h - puck') . n) n (a puck pinned at a wall stops the hand).
+    Quasi-static (Mason 1986): the hand-puck contact is frictionless (env: condim 1), so the puck takes the hand's
+    normal velocity; friction and damping stop it within a control step, so no momentum is carried (see energy_loss)."""
 
     name = "pusher"
     keypoint_names = ("hand", "puck")
@@ -363,8 +357,7 @@ class PusherModel(TaskModel):
                 "puck_work": smooth_hinge(dp - dh_norm * reach - s["contact_tol"])}
 
     def controller(self, y, y_goal):
-        """Get behind the puck (around it if needed), push it along the line to its goal, then
-        take the hand to its goal."""
+        """Get behind the puck (around it if needed), push it along the line to its goal, then the hand to its goal."""
         s = self.scene
         R = s["hand_radius"] + s["puck_radius"]
         hand, puck, target = y[:, :2], y[:, 2:4], y_goal[:, 2:4]
@@ -406,11 +399,10 @@ class PickPlaceModel(TaskModel):
     with its centre inside the opening, that grip <= 2 h + grip_hold_tol, and that a[3] < -0.075
     (the env's pads squeeze only while commanded to close; slip at weak squeezes is not modelled);
     cube' = held hand' + (1 - held) (v + pad_push) (pad_push: quasi-static shove by a pad, xy);
-    v' = held K_HOLD (hand' - v) + (1 - held) (-g e_z + N e_z - mu N v / |v|_eps - D_TABLE
-    sigma(K pen) v_z e_z), with the table's normal force per unit mass N = K_TABLE sp(pen),
-    pen = table_z + h - cube_z: gravity, a stiff critically damped table contact and Coulomb
-    friction (cube_friction), smoothed at |v| ~ FRICTION_EPS N / g. The table is unbounded in xy
-    (the hand box keeps the cube well inside the real one)."""
+    v' = held K_HOLD (hand' - v) + (1 - held) (-g e_z + N e_z - mu N v / |v|_eps - D_TABLE sigma(K pen) v_z e_z), with
+    the table's normal force per unit mass N = K_TABLE sp(pen), pen = table_z + h - cube_z: gravity, a stiff critically
+    damped table contact and Coulomb friction (cube_friction), smoothed at |v| ~ FRICTION_EPS N / g. The table is
+    unbounded in xy (the hand box keeps the cube well inside the real one)."""
 
     name = "pickplace"
     keypoint_names = ("hand", "cube", "pad_l", "pad_r")
@@ -475,11 +467,10 @@ class PickPlaceModel(TaskModel):
         return torch.cat([hand_dot, grip_dot[:, None], cube_dot, vel_dot], -1)  # (B, 10)
 
     def pad_push(self, y, hand_dot, grip_dot):
-        """(B, 2) horizontal cube velocity from the pads pushing it (quasi-static, friction dominates).
-        For each pad: per-axis box overlaps o (pad vs cube); contact gate prod_a sigmoid(K o_a); the
-        push acts along the horizontal axis of least overlap (soft choice sigmoid(K (o_y - o_x))) with
-        speed sp(pad velocity toward the cube) + K_PEN hinge(o). A closing pad thus centres an
-        off-centre cube in the opening, and a pad moving sideways into the cube shoves it."""
+        """(B, 2) horizontal cube velocity from the pads pushing it (quasi-static). For each pad: per-axis box overlaps
+        o (pad vs cube); contact gate prod_a sigmoid(K o_a); the push acts along the horizontal axis of least overlap
+        (soft choice sigmoid(K (o_y - o_x))) with speed sp(pad velocity toward the cube) + K_PEN hinge(o). A closing pad
+        thus centres an off-centre cube in the opening, and a pad moving sideways into the cube shoves it."""
         h, px = self.scene["cube_half"], self.scene["pad_half"][0]
         half = self.c("pad_half", y) + h  # (3,) overlap threshold per axis
         v = torch.zeros_like(y[:, 4:6])
@@ -501,8 +492,7 @@ class PickPlaceModel(TaskModel):
         zeros, pad = torch.zeros_like(y[:, 3]), self.c("pad_half", y)
         off = torch.stack([y[:, 3] / 2 + px, zeros, zeros], -1)
         palm = y[:, :3] + torch.stack([zeros, zeros, zeros + pz + mz], -1)
-        return {"pad_l": (y[:, :3] - off, pad), "pad_r": (y[:, :3] + off, pad),
-                "palm": (palm, self.c("palm_half", y))}
+        return {"pad_l": (y[:, :3] - off, pad), "pad_r": (y[:, :3] + off, pad), "palm": (palm, self.c("palm_half", y))}
 
     def forward_kinematics(self, y):
         p = self.parts(y)
@@ -529,9 +519,8 @@ class PickPlaceModel(TaskModel):
         return v
 
     def energy_terms(self, y_t, y_next):
-        """hand_speed / grip_speed: per-step displacement within the actuator bounds;
-        cube_lift: the cube's potential energy rises only when a closed grip holds it
-        (no other source of work lifts it): d cube_z <= 0 unless held at t."""
+        """hand_speed / grip_speed: per-step displacement within the actuator bounds; cube_lift: the cube's potential
+        energy rises only when a closed grip holds it (no other work lifts it): d cube_z <= 0 unless held at t."""
         s = self.scene
         d = y_next[:, :7] - y_t[:, :7]
         _, held, _ = self.grasp(self.to_ode(y_t))
@@ -587,10 +576,9 @@ PHYSICS = {"reacher": ReacherModel(), "pusher": PusherModel(), "pickplace": Pick
 
 # ------------------------------------------------------------------ loss terms (Alg. 1, line 7)
 def ode_consistency_loss(model, y_t, u_t, y_next, scale=None):
-    """ODE consistency of Alg. 1, line 7: mean_B ||y_{t+1} - RK4(y_t, a_t)||^2 over the
-    z_I components (model.z_index), on REAL consecutive frames (x_t, a_t, x_{t+1}). y_t, y_next are
-    z_I-sized, (B, state_dim) or (B, ode_dim); `scale` (len(z_index),) divides each component (e.g.
-    the data std) so that metres and radians weigh alike; without it the units are m^2 / rad^2."""
+    """ODE consistency of Alg. 1, line 7: mean_B ||y_{t+1} - RK4(y_t, a_t)||^2 over the z_I components (model.z_index),
+    on REAL consecutive frames (x_t, a_t, x_{t+1}). y_t, y_next are z_I-sized, (B, state_dim) or (B, ode_dim); `scale`
+    (len(z_index),) divides each component (the data std) so metres and radians weigh alike; else in m^2 / rad^2."""
     Z = model.z_index
     err = model.step(model.to_ode(y_t), u_t)[:, Z] - model.to_ode(y_next)[:, Z]
     if scale is not None:
@@ -606,10 +594,9 @@ def constraint_loss(model, y):
 
 
 def energy_loss(model, y_t, y_next):
-    """Energy / smoothness term of Sec. 4.3 ("Conservation Laws") on consecutive states: mean of
-    W_LENGTH (joint speeds in rad: x the arm's reach) x the task's energy_terms. Momentum is not
-    conserved in these friction-dominated scenes (the puck moves only as far as the hand pushing it,
-    the cube rises only when held), so it is not a loss; actuator-bounded displacement is."""
+    """Energy / smoothness term of Sec. 4.3 ("Conservation Laws") on consecutive states: mean of W_LENGTH (joint speeds
+    in rad: x the arm's reach) x the task's energy_terms. Momentum is not conserved in these friction-dominated scenes
+    (see the energy_terms), so it is not a loss; actuator-bounded displacement is."""
     terms = model.energy_terms(model.to_ode(y_t), model.to_ode(y_next))
     scale = W_LENGTH * (sum(model.scene["link_lengths"]) if model.name == "reacher" else 1.0)
     return scale * sum(terms.values()).mean()

@@ -3,11 +3,10 @@
 Paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
 Self-Supervised RL" (PI-RIG), Secs. 4.4 and 5.
 
-Stages (Fig. 1): (1) exploration data (envs.collect) -> (2) the method's VAE (vae.py) -> (3) TD3
-+ HER in the method's goal space with the method's goal sampler (agent.py) -> (4) evaluation on
-fixed goal images every epoch. What differs between the methods lives in one goal-space class
-each (`GOAL_SPACES`): what the agent observes, how a goal is proposed, how HER's "env" relabel
-goals are drawn, and the reward.
+Stages (Fig. 1): (1) exploration data (envs.collect) -> (2) the method's VAE (vae.py) -> (3) TD3 + HER in the method's
+goal space with the method's goal sampler (agent.py) -> (4) evaluation on fixed goal images every epoch. What differs
+between the methods lives in one goal-space class each (`GOAL_SPACES`): what the agent observes, how a goal is proposed,
+how HER's "env" relabel goals are drawn, and the reward.
 
   pirig    p3-VAE (Eqs. 5-10), goals by Eq. (11) (Sec. 4.4's four steps: `pirig_goal`), reward
            -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
@@ -41,13 +40,11 @@ import vae
 from agent import TD3, HERBuffer, TD3Config, add_config_args, arg, config_from_args
 
 METHODS = ("pirig", "rig", "skewfit", "ccrig", "oracle")
-LATENT_METHODS = METHODS[:4]
 
 
 @dataclasses.dataclass
 class Config:
-    """Budget and hyper-parameters of one run, in the order of Fig. 1's stages (data, VAE, RL,
-    evaluation); every field is a flag of `python pirig.py`."""
+    """A run's budget and hyper-parameters in the order of Fig. 1's stages; each field is a `python pirig.py` flag."""
     n_collect: int = arg(10_000, "frames of exploration data for VAE training (RIG: 10k)")
     labelled_fraction: float = arg(0.1, "share of frames keeping their simulator state z_I* (Eq. 8)")
     vae_epochs: int = arg(12, "passes of PI-RIG's p3-VAE over the collected frames")
@@ -185,11 +182,10 @@ def fit_vae(method, env, data, cfg, log=print):
 
 @torch.no_grad()
 def vae_check(space, env, cfg, n=500, log=print):
-    """Are the method's prior goals goals? On n frames of an exploration no VAE trains on (the judge's
-    calibration seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part
-    (envs.part_masks), the share of real frames and of decoded prior samples z ~ p(z) showing it (>= 4
-    px), and the median distance (px) of its centroid in a frame from that in the frame's reconstruction
-    (84 px where the reconstruction lacks it)."""
+    """Are the method's prior goals goals? On n frames of an exploration no VAE trains on (the judge's calibration
+    seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part (envs.part_masks), the share
+    of real frames and of decoded prior samples z ~ p(z) showing it (>= 4 px), and the median distance (px) of its
+    centroid in a frame from that in the frame's reconstruction (84 px where the reconstruction lacks it)."""
     act = physics.PHYSICS[env.name].act
     frames = envs.collect(env, n, np.random.default_rng(seeds_of(cfg).judge_calib), act, log=None)
     x, model = frames["image"], space.model
@@ -257,10 +253,9 @@ SAMPLER_WEIGHTS = {"PR": lambda P, R: P * R, "P": lambda P, R: P, "R": lambda P,
 
 
 def pirig_goal(model, z_now, n_candidates, horizon, rng, generator, weights="PR"):
-    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps; one goal per row of z_now.
-    weights (Config.sampler) names the step-4 weights: P * R, or an ablation's P, R or none.
-    A goal is a physical state: the candidates draw z_I from the prior and keep the current frame's
-    appearance z_E (the frames' mu_E sit far from N(0, I), and a prior z_E paints no valid scene)."""
+    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps, one goal per row of z_now; weights: step 4's
+    (Config.sampler: P * R, or an ablation's). A goal is a physical state: the candidates draw z_I from the prior and
+    keep the current frame's appearance z_E (frames' mu_E are far from N(0, I): a prior z_E paints no valid scene)."""
     B = len(z_now)  # (B, D) current latents
     z = model.sample_prior(B * n_candidates, generator=generator).reshape(B, n_candidates, -1)  # step 1
     z[:, :, model.dim_I:] = torch.as_tensor(z_now)[:, None, model.dim_I:]  # z_E of the current frame
@@ -376,9 +371,7 @@ class PIRIGGoals(GoalSpace):
         return self.goals[k]
 
     def env_goals(self, n, rng):
-        if self.pool is None:
-            return super().env_goals(n, rng)
-        return self.pool[rng.integers(len(self.pool), size=n)]
+        return super().env_goals(n, rng) if self.pool is None else self.pool[rng.integers(len(self.pool), size=n)]
 
     @torch.no_grad()
     def imagined(self, n, data):
@@ -416,9 +409,8 @@ class CCRIGGoals(GoalSpace):
 
 
 class SkewFitGoals(GoalSpace):
-    """Skew-Fit: score replay frames by p^(x), draw goals and retraining data proportional to
-    p^(x)^alpha, retrain the VAE online, re-encode the replay buffer. Until the first retrain the
-    goals are prior samples, as RIG's."""
+    """Skew-Fit: score replay frames by p^(x), draw goals and retraining data proportional to p^(x)^alpha, retrain the
+    VAE online, re-encode the replay buffer. Until the first retrain the goals are prior samples, as RIG's."""
 
     images = True
 
@@ -437,7 +429,7 @@ class SkewFitGoals(GoalSpace):
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
 
     def end_epoch(self, epoch, buffer):
-        """Every skew_retrain_every epochs: fit the VAE to frames drawn proportional to p^(x)^alpha,
+        """Every skew_retrain_every epochs: fit the VAE to frames drawn ~ p^(x)^alpha,
         then score a fresh pool with the retrained model and refresh the buffer's latents. The
         training draws use the weights of the last scoring (the first retrain scores first), as
         rlkit's online VAE trains on the priorities of its last latent refresh."""
@@ -515,8 +507,8 @@ def image_distance(x, x_goal):
 
 
 def eval_episode(env, space, agent, goal, x_goal, seed):
-    """One deterministic episode toward `goal` (goal image x_goal) -> (last obs, its info, the
-    agent's last observation, its goal, the first obs)."""
+    """One deterministic episode toward `goal` (image x_goal) -> (last obs, its info, the agent's last
+    observation and goal, the first obs)."""
     obs, info = first = env.reset(seed=seed, goal=goal)
     x0 = obs["image"]  # the episode's first frame: CC-RIG's context (ignored by the others)
     z_g, o = space.eval_goal(obs, x_goal, x0), space.observe(obs, x0)
@@ -545,8 +537,7 @@ def evaluate(env, space, agent, eval_goals, seeds):
 
 
 class StateRegressor(nn.Module):
-    """The validity judge's reader: a conv net trained on real frames and their states, sharing nothing
-    with any method's VAE; it predicts normalised states."""
+    """The validity judge's reader: a conv net fitted to real frames' normalised states, sharing nothing with a VAE."""
 
     def __init__(self, state_mean, state_std):
         super().__init__()
@@ -576,10 +567,9 @@ def gaussian_blur(x, sigma):
 
 
 def band_pass(images, fine=2.0, coarse=8.0):
-    """Images (uint8 frames or decoded (B, 3, 84, 84)) -> (B, 3, 84, 84) band-passed per channel: a
-    Gaussian low-pass of `fine` px minus one of about `coarse` px (a difference of Gaussians, zero gain
-    for a constant). What is left is where the objects are, neither the blur a VAE adds nor a tint or
-    gradient of the background."""
+    """Images (uint8 frames or decoded (B, 3, 84, 84)) -> (B, 3, 84, 84) band-passed per channel: a Gaussian low-pass of
+    `fine` px minus one of about `coarse` px (a difference of Gaussians, zero gain for a constant). What is left is
+    where the objects are, neither the blur a VAE adds nor a tint or gradient of the background."""
     x = vae.as_image_tensor(images)
     B, C, H, W = x.shape
     x = x.reshape(B * C, 1, H, W)
@@ -591,11 +581,10 @@ def band_pass(images, fine=2.0, coarse=8.0):
 
 @torch.no_grad()
 def render_compare(judge, env, images, sweeps=5):
-    """Render-and-compare: the valid simulator state that best explains each image, and how well ->
-    (distances (B,), its renders (B, 84, 84, 3) uint8). Start from the judge's reading moved to the
-    nearest valid state (env.nearest_valid); refine it by coordinate descent on the distance, steps
-    from 2x the regressor's error on new frames per component, halved each sweep. Distance: L2 between
-    the image and the render after band_pass (judge_accepts turns it into the verdict)."""
+    """Render-and-compare: the valid simulator state that best explains each image, and how well -> (distances (B,),
+    renders (B, 84, 84, 3) uint8). Start from the judge's reading moved to the nearest valid state (env.nearest_valid);
+    refine it by coordinate descent on the distance, steps from 2x the regressor's error on new frames per component,
+    halved each sweep. Distance: L2 between image and render after band_pass (judge_accepts gives the verdict)."""
     target = torch.cat([band_pass(images[i:i + 256]) for i in range(0, len(images), 256)])
 
     def score(states, rows):
@@ -722,10 +711,9 @@ def save_pairs(left, right, accepted, path, n=24, cols=4):
 
 # --- The pipeline -----------------------------------------------------------------------------
 def train(env_name, method, cfg=None, out_dir=None, log=print):
-    """Fig. 1 for one (env, method, seed): data -> VAE -> RL with the method's goals -> evaluation.
-    Writes to out_dir (if given): progress.csv (one row per epoch), final.json, vae.pt, agent.pt,
-    imagined_goals.png, reconstructions.png. Returns the final metrics dict (cfg.epochs = 0: the
-    VAE, its pictures and its validity rate only)."""
+    """Fig. 1 for one (env, method, seed): data -> VAE -> RL with the method's goals -> evaluation. Writes to out_dir
+    (if given): progress.csv (one row per epoch), final.json, vae.pt, agent.pt, imagined_goals.png, reconstructions.png.
+    Returns the final metrics dict (cfg.epochs = 0: the VAE, its pictures and its validity rate only)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     cfg = cfg or Config()
@@ -810,10 +798,7 @@ def run_episode(env, space, agent, k, obs, rng, random_steps=0):
     goal = space.episode_goal(k, obs)  # Fig. 1: the imagined (or true) goal of the episode
     ag, acts, imgs = [space.achieved(obs, o[0])], [], [x0]
     for t in range(env.max_episode_steps):
-        if t < random_steps:
-            a = rng.uniform(-1, 1, env.action_dim).astype(np.float32)
-        else:
-            a = agent.explore(o[-1], goal)
+        a = rng.uniform(-1, 1, env.action_dim).astype(np.float32) if t < random_steps else agent.explore(o[-1], goal)
         obs, _, terminated, truncated, _ = env.step(a, render=space.latent)  # obs = next_obs
         o.append(space.observe(obs, x0))
         ag.append(space.achieved(obs, o[-1]))

@@ -43,9 +43,8 @@ import physics as physics_module
 IMAGE_SIZE = 84
 LOG_2PI = math.log(2.0 * math.pi)
 
-# Decoder noise of p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]: a puck moved by one pixel (~30 pixel
-# values changing by ~0.5) costs ~400 nats, far above the few nats the KL charges per latent: small
-# objects stay in the code.
+# Decoder noise of p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]: a puck moved by one pixel (~30 pixel values changing
+# by ~0.5) costs ~400 nats, far above the few nats the KL charges per latent: small objects stay in the code.
 SIGMA_X = 0.1
 # Soft-argmax temperature of the beta-VAE's / CC-VAE's ConvEncoder (scaled=True), see ConvEncoder
 KEYPOINT_TEMP = 20.0
@@ -123,8 +122,7 @@ class ConvDecoder(nn.Module):
             nn.ReLU(), nn.ConvTranspose2d(64, 32, 3, 2, 1), nn.ReLU(),  # (B, 32, 11, 11)
             nn.ConvTranspose2d(32, 32, 3, 2, 1), nn.ReLU(),  # (B, 32, 21, 21)
             nn.ConvTranspose2d(32, 16, 4, 2, 1), nn.ReLU(),  # (B, 16, 42, 42)
-            nn.ConvTranspose2d(16, out_channels, 4, 2, 1),   # (B, 3, 84, 84)
-        )
+            nn.ConvTranspose2d(16, out_channels, 4, 2, 1))  # (B, 3, 84, 84)
         if zero_init:  # start at the mean frame: a random z -> image map costs ~200 nats the net first undoes
             nn.init.zeros_(self.deconv[-1].weight), nn.init.zeros_(self.deconv[-1].bias)
 
@@ -139,8 +137,7 @@ class GaussianHead(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: int):
         super().__init__()
-        self.mu = nn.Linear(in_dim, out_dim)
-        self.logvar = nn.Linear(in_dim, out_dim)
+        self.mu, self.logvar = nn.Linear(in_dim, out_dim), nn.Linear(in_dim, out_dim)
 
     def forward(self, h):
         return self.mu(h), self.logvar(h).clamp(-12.0, 6.0)
@@ -347,15 +344,13 @@ class AffineState(nn.Module):
 
 # Kinematic chains drawn as line maps by the physics layer (pairs of physics.keypoint_names): the
 # reacher's two links are ~20 px long, too long for the renderer's receptive field to join two dots.
-SKELETON = {"reacher": (("base", "elbow"), ("elbow", "tip")), "pusher": (),
-            "pickplace": (("pad_l", "pad_r"),)}
+SKELETON = {"reacher": (("base", "elbow"), ("elbow", "tip")), "pusher": (), "pickplace": (("pad_l", "pad_r"),)}
 
 
 class PhysicsLayer(nn.Module):
-    """The non-trainable f_E of Eq. (5): forward kinematics -> camera projection pixel = (u/w, v/w),
-    [u, v, w]^T = P [x, y, z, 1]^T (u the column, v the row, pixel (r, c) centred at (c + 0.5, r + 0.5))
-    -> a Gaussian map exp(-d^2 / (2 sigma_px^2)) per key point, then one per SKELETON link (d = distance
-    to the projected segment). Only buffers and constants: no trainable parameters."""
+    """The non-trainable f_E of Eq. (5): forward kinematics -> camera projection pixel = (u/w, v/w), [u, v, w]^T =
+    P [x, y, z, 1]^T (u the column, v the row, pixel (r, c) centred at (c + 0.5, r + 0.5)) -> a Gaussian map
+    exp(-d^2 / (2 sigma_px^2)) per key point, then one per SKELETON link (d = distance to the projected segment)."""
 
     def __init__(self, physics, camera_matrix, sigma_px: float = 1.5, size: int = IMAGE_SIZE):
         super().__init__()
@@ -433,8 +428,7 @@ class Renderer(nn.Module):
 
 
 class P3Decoder(nn.Module):
-    """Eq. (5): E[x] = f_E(F[f_I^theta(z_I), z_E]), F = physics.rollout: k RK4 control steps from
-    to_ode(y) under the action (B, A) held."""
+    """Eq. (5): E[x] = f_E(F[f_I^theta(z_I), z_E]), F = physics.rollout: k RK4 steps from to_ode(y), action held."""
 
     def __init__(self, physics, camera_matrix, state_mean, state_std, dim_E, sigma_px):
         super().__init__()
@@ -517,8 +511,7 @@ def _decode_terms(decode_fn, model, x, z_I, z_E, x_next, action):
     one batched decoder call. One latent explains the pair given a_t, so their sum is still an ELBO's
     likelihood: a physics-consistent z_I must also predict the next frame."""
     x_hat, x_hat_next = decode_fn(z_I, z_E, action, 0, True)
-    return (reconstruction_log_lik(x, x_hat, model.sigma_x),
-            reconstruction_log_lik(x_next, x_hat_next, model.sigma_x))
+    return reconstruction_log_lik(x, x_hat, model.sigma_x), reconstruction_log_lik(x_next, x_hat_next, model.sigma_x)
 
 
 def supervised_elbo(model, x, z_I_star, x_next, action, h=None):
@@ -616,10 +609,9 @@ def p3vae_objective(model, batch):
 
 def build_vae(method, env_name, camera_matrix, states, dim_E=2, physics_weights=(10.0, 10.0, 10.0),
               stop_gradient=True, rig_labels=False):
-    """The image model of one method of pirig.METHODS, each with the p3-VAE's latent size |z_I| + dim_E
-    (4 / 6 / 9 for reacher / pusher / pickplace at dim_E = 2); states (N, S): the normaliser of the
-    labels. The ablations (pirig.Config): the p3-VAE's (w_constraint, w_ode, w_energy) and
-    stop-gradient; rig_labels: RIG's beta-VAE with L_c on the labelled frames (labels without physics)."""
+    """The image model of a method of pirig.METHODS, each with the p3-VAE's latent size |z_I| + dim_E (4 / 6 / 9 for
+    reacher / pusher / pickplace at dim_E = 2); states (N, S): the labels' normaliser. The ablations (pirig.Config):
+    the p3-VAE's (w_constraint, w_ode, w_energy) and stop-gradient; rig_labels: RIG's beta-VAE with L_c."""
     ph = physics_module.PHYSICS[env_name]
     latent_dim = len(ph.z_index) + dim_E
     mean, std = state_normaliser(states[:, ph.z_index])
@@ -678,11 +670,10 @@ def batch_indices(data, batch_size, rng, labelled_share=None):
 
 @torch.no_grad()
 def vae_check(model, images, context=None, max_frames: int = 500, collapse_std: float = 0.05):
-    """Posterior of up to max_frames (held-out) frames (context: a ConditionalVAE's x0) -> per dim std_mu (the
-    code's spread over frames), mean_sigma, spread = sqrt(var(mu) + mean(sigma^2)) (the aggregate posterior's
-    std, ~1 if it matches N(0, I)); recon_sq (squared error of decode(mu), summed over pixels); collapsed:
-    max std_mu < collapse_std, all frames encode to ~one point (prior goals, latent distances meaningless);
-    active: the dims whose means spread >= 0.3 over the frames."""
+    """Posterior of up to max_frames (held-out) frames (context: a ConditionalVAE's x0) -> per dim std_mu (the code's
+    spread over frames), mean_sigma, spread = sqrt(var(mu) + mean(sigma^2)) (the aggregate posterior's std, ~1 if it
+    matches N(0, I)); recon_sq (squared error of decode(mu), summed over pixels); collapsed: max std_mu < collapse_std,
+    all frames encode to ~one point (prior goals, latent distances meaningless); active: dims with std_mu >= 0.3."""
     was_training, idx = model.training, np.linspace(0, len(images) - 1, min(len(images), max_frames)).astype(int)
     model.eval()
     mu, lv, sq = [], [], []
