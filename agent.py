@@ -117,8 +117,7 @@ class Normalizer(nn.Module):
         x = x.detach().to(torch.float64)
         n_b, mean_b = x.shape[0], x.mean(0)
         m2_b = ((x - mean_b) ** 2).sum(0)
-        n = self.count + n_b
-        delta = mean_b - self.mean
+        n, delta = self.count + n_b, mean_b - self.mean
         self.mean += delta * n_b / n
         self.m2 += m2_b + delta ** 2 * self.count * n_b / n
         self.count.copy_(n)
@@ -319,8 +318,7 @@ class HERBuffer:
         # Relabel: u < f_rollout keeps the rollout goal, then env goals, then future goals
         u = rng.random(batch_size)
         f_roll, f_env, _ = self.fractions
-        is_env = (u >= f_roll) & (u < f_roll + f_env)
-        is_future = u >= f_roll + f_env
+        is_env, is_future = (u >= f_roll) & (u < f_roll + f_env), u >= f_roll + f_env
         if is_env.any():
             goal[is_env] = self.env_goal_sampler(int(is_env.sum()), rng)
         t_future = t + 1 + np.floor(rng.random(batch_size) * (self.length[e] - t)).astype(np.int64)

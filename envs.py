@@ -757,8 +757,7 @@ class PickPlace(GoalEnv):
 
     def _nearest_valid(self, s):
         sc, h = self.scene, self.scene["cube_half"]
-        hand = np.clip(s[:, :3], sc["hand_low"], sc["hand_high"])
-        grip = np.clip(s[:, 3:4], *sc["grip_range"])
+        hand, grip = np.clip(s[:, :3], sc["hand_low"], sc["hand_high"]), np.clip(s[:, 3:4], *sc["grip_range"])
         cube_xy = np.clip(s[:, 4:6], np.add(sc["table_low"], h), np.subtract(sc["table_high"], h))
         resting = np.concatenate([hand, grip, cube_xy, np.full_like(grip, sc["table_z"] + h)], -1)
         held = np.concatenate([hand, np.full_like(grip, 2 * h), hand + (0.0, 0.0, sc["grasp_offset"])], -1)

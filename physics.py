@@ -111,8 +111,7 @@ class TaskModel:
     (pickplace: the cube's velocity) after them. z_I holds the state components `z_index` (all of them, except the
     reacher's: its joint angles, the tip following by forward kinematics); to_ode completes a z_I-sized state."""
 
-    name = None
-    keypoint_names = ()
+    name, keypoint_names = None, ()
 
     def __init__(self):
         s = self.scene = envs.SCENE[self.name]
@@ -213,8 +212,7 @@ class ReacherModel(TaskModel):
     clip(q + a max_joint_step, range) within one control step (env), so the step-averaged joint
     velocity is a max_joint_step / dt, stopped at the joint limits; tip' = J(q) q'."""
 
-    name = "reacher"
-    keypoint_names = ("base", "elbow", "tip")
+    name, keypoint_names = "reacher", ("base", "elbow", "tip")
 
     def __init__(self):
         super().__init__()
@@ -246,8 +244,7 @@ class ReacherModel(TaskModel):
 
     def forward_kinematics(self, y):
         elbow, _ = self.fk(y[:, :2])
-        base = self.c("base_xy", y).expand_as(elbow)
-        z = self.c("arm_z", y).expand(y.shape[0], 1)
+        base, z = self.c("base_xy", y).expand_as(elbow), self.c("arm_z", y).expand(y.shape[0], 1)
         pts = [base, elbow, y[:, 2:4]]  # the tip key point is the state's tip (the simulator's "tip" site)
         return torch.stack([torch.cat([p, z], -1) for p in pts], 1)  # (B, 3, 3)
 
@@ -303,8 +300,7 @@ class PusherModel(TaskModel):
     Quasi-static (Mason 1986): the hand-puck contact is frictionless (env: condim 1), so the puck takes the hand's
     normal velocity; friction and damping stop it within a control step, so no momentum is carried (see energy_loss)."""
 
-    name = "pusher"
-    keypoint_names = ("hand", "puck")
+    name, keypoint_names = "pusher", ("hand", "puck")
 
     def __init__(self):
         super().__init__()
@@ -321,8 +317,7 @@ class PusherModel(TaskModel):
         hand_dot = limit_stop(hand, u * (s["hand_step"] / self.dt), *self.hand_box(y), K_LIMIT)
         d = puck - hand
         dist = safe_norm(d, eps=1e-6)
-        n = d / dist[:, None]
-        pen = s["hand_radius"] + s["puck_radius"] - dist
+        n, pen = d / dist[:, None], s["hand_radius"] + s["puck_radius"] - dist
         gate = torch.sigmoid(K_PUSH * pen)
         speed = gate * (softplus((hand_dot * n).sum(-1), BETA_V) + K_PEN * smooth_hinge(pen))
         lo, hi = self.puck_box(y)
@@ -348,10 +343,8 @@ class PusherModel(TaskModel):
         puck_work: friction dominates, so the puck moves no farther than the hand pushing it, and
         only if the hand can touch it within the step: |d puck| <= |d hand| sigma(K (R + |d hand| - dist))."""
         s = self.scene
-        dh = y_next[:, :2] - y_t[:, :2]
-        dp = safe_norm(y_next[:, 2:4] - y_t[:, 2:4])
-        dh_norm = safe_norm(dh)
-        dist = safe_norm(y_t[:, 2:4] - y_t[:, :2])
+        dh, dp = y_next[:, :2] - y_t[:, :2], safe_norm(y_next[:, 2:4] - y_t[:, 2:4])
+        dh_norm, dist = safe_norm(dh), safe_norm(y_t[:, 2:4] - y_t[:, :2])
         reach = torch.sigmoid(K_CONTACT * (s["hand_radius"] + s["puck_radius"] + dh_norm - dist))
         return {"hand_speed": smooth_hinge(dh.abs() - SERVO_SLACK * s["hand_step"]).sum(-1),
                 "puck_work": smooth_hinge(dp - dh_norm * reach - s["contact_tol"])}
@@ -365,8 +358,7 @@ class PusherModel(TaskModel):
         dist = safe_norm(to_goal)
         e = to_goal / dist[:, None]  # push direction
         nrm = torch.stack([-e[:, 1], e[:, 0]], -1)
-        along = ((hand - puck) * e).sum(-1, keepdim=True)
-        side = ((hand - puck) * nrm).sum(-1, keepdim=True)
+        along, side = ((hand - puck) * e).sum(-1, keepdim=True), ((hand - puck) * nrm).sum(-1, keepdim=True)
         sgn = torch.where(side >= 0, 1.0, -1.0)
         around_near = puck + along * e + sgn * (R + 0.025) * nrm  # step sideways, out of the way
         around_far = puck - (R + 0.02) * e + sgn * (R + 0.025) * nrm  # then behind it
@@ -404,8 +396,7 @@ class PickPlaceModel(TaskModel):
     damped table contact and Coulomb friction (cube_friction), smoothed at |v| ~ FRICTION_EPS N / g. The table is
     unbounded in xy (the hand box keeps the cube well inside the real one)."""
 
-    name = "pickplace"
-    keypoint_names = ("hand", "cube", "pad_l", "pad_r")
+    name, keypoint_names = "pickplace", ("hand", "cube", "pad_l", "pad_r")
 
     def __init__(self):
         super().__init__()

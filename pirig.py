@@ -429,10 +429,9 @@ class SkewFitGoals(GoalSpace):
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
 
     def end_epoch(self, epoch, buffer):
-        """Every skew_retrain_every epochs: fit the VAE to frames drawn ~ p^(x)^alpha,
-        then score a fresh pool with the retrained model and refresh the buffer's latents. The
-        training draws use the weights of the last scoring (the first retrain scores first), as
-        rlkit's online VAE trains on the priorities of its last latent refresh."""
+        """Every skew_retrain_every epochs: fit the VAE to frames drawn ~ p^(x)^alpha, then score a fresh pool with the
+        retrained model and refresh the buffer's latents. The training draws use the weights of the last scoring (the
+        first retrain scores first), as rlkit's online VAE trains on the priorities of its last latent refresh."""
         if epoch % self.cfg.skew_retrain_every:
             return
         if self.pool is None:
@@ -521,9 +520,8 @@ def eval_episode(env, space, agent, goal, x_goal, seed):
 
 
 def evaluate(env, space, agent, eval_goals, seeds):
-    """Stage 4: the paper's metrics at the last step of one episode per fixed goal (means), the share
-    of episodes whose object moved more than 1 cm, and the reference "not moved": the object distance
-    had the object stayed where the episode's (seeded) reset put it."""
+    """Stage 4: the paper's metrics at the last step of one episode per fixed goal (means), the share of episodes whose
+    object moved over 1 cm, and the "not moved" reference: the object distance had it stayed at its (seeded) reset."""
     rows, obj = [], env.object_index
     for i, (goal, x_g) in enumerate(zip(*eval_goals)):
         obs, info, z_T, z_g, first = eval_episode(env, space, agent, goal, x_g, seeds.eval_reset + i)
@@ -764,8 +762,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
                     owed -= 1
         space.end_epoch(epoch, buffer)
         # Stage 4: evaluation on the fixed goals
-        metrics = evaluate(env, space, agent, eval_goals, seeds)
-        now = time.time()
+        metrics, now = evaluate(env, space, agent, eval_goals, seeds), time.time()
         history.append(dict(epoch=epoch, env_steps=t_env, **metrics,
                             steps_per_s=round((t_env - steps0) / (now - t_epoch), 1), wall_s=round(now - t_start, 1)))
         log(epoch_line(tag, history[-1], (now - t_rl) / epoch * (cfg.epochs - epoch), cfg.epochs))

@@ -7,12 +7,11 @@
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
 
-Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt,
-imagined_goals.png, reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the data and the
-validity judge every method of that (env, seed) shares. A run with final.json is skipped on rerun;
-files are written atomically, so an interrupted run_all restarts the unfinished runs cleanly.
-OUT/report.md holds Table 1 (mean and 95% CI over seeds), the goal validity rates, the ablations
-and the figures. This module contains no algorithm code: it calls pirig.train.
+Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt, imagined_goals.png,
+reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the data and the validity judge every method of that
+(env, seed) shares. A run with final.json is skipped on rerun; files are written atomically, so an interrupted run_all
+restarts the unfinished runs cleanly. OUT/report.md holds Table 1 (mean and 95% CI over seeds), the goal validity rates,
+the ablations and the figures. This module contains no algorithm code: it calls pirig.train.
 """
 import argparse
 import csv
@@ -217,8 +216,7 @@ def plot_curves(res, env_name, path):
                 continue
             n = min(len(rows) for _, rows in runs)
             y = np.array([[r[key] for r in rows[:n]] for _, rows in runs])  # (seeds, epochs)
-            x = np.arange(1, n + 1)
-            m = y.mean(0)
+            x, m = np.arange(1, n + 1), y.mean(0)
             ax.plot(x, m, label=METHOD_LABEL[method], marker="o" if n < 10 else None, ms=3)
             if len(y) > 1:
                 ci = t_975(len(y) - 1) * y.std(0, ddof=1) / math.sqrt(len(y))
@@ -365,8 +363,7 @@ def report(out):
         lines += [line for env_name in ablated for line in ablation_lines(res, env_name)]
     lines += ["", "## Wall time per run (s)", "", "| env | method | mean wall s |", "|---|---|---|"]
     lines += [f"| {e} | {m} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |" for (e, m), runs in sorted(res.items())]
-    total = sum(f["wall_s"] for runs in res.values() for f, _ in runs)
-    n_runs = sum(len(runs) for runs in res.values())
+    total, n_runs = sum(f["wall_s"] for runs in res.values() for f, _ in runs), sum(len(runs) for runs in res.values())
     lines += ["", f"Sum over the {n_runs} runs: {total:.0f} s ({total / 3600:.2f} h of one core each; the "
               "collection and judge of each (env, seed), run before them, are not included)."]
     pirig.write_atomic(os.path.join(out, "report.md"), "\n".join(lines) + "\n")

@@ -239,8 +239,7 @@ class BetaVAE(ImageVAE):
         x = as_image_tensor(batch["image"])
         mu, logvar = self.encode_dist(x)
         z = reparameterize(mu, logvar)
-        log_lik = reconstruction_log_lik(x, self.decode_mean(z), self.sigma_x)
-        kl = gaussian_kl(mu, logvar)
+        log_lik, kl = reconstruction_log_lik(x, self.decode_mean(z), self.sigma_x), gaussian_kl(mu, logvar)
         loss = beta_vae_loss(log_lik, kl, self.beta * self.kl_scale)
         info = {"log_lik": log_lik.mean().item(), "kl": kl.mean().item()}
         lab = torch.as_tensor(batch["labelled"]).bool() if self.labels else torch.zeros(1, dtype=torch.bool)
@@ -583,8 +582,7 @@ def p3vae_objective(model, batch):
         tie-breakers that do not fight the labels where the smooth ODE models the contacts imperfectly.
       w_next = 1: the next frame is a second observation of the same latent, weighted like x_t."""
     x, x1 = as_image_tensor(batch["image"]), as_image_tensor(batch["next_image"])
-    a = torch.as_tensor(batch["action"], dtype=torch.float32)
-    lab = torch.as_tensor(batch["labelled"]).bool()
+    a, lab = torch.as_tensor(batch["action"], dtype=torch.float32), torch.as_tensor(batch["labelled"]).bool()
     state = torch.as_tensor(batch["state"], dtype=torch.float32)
     h = model.encoder(x)  # (B, feat), shared by L, U, L_c and the physics loss
     mu_I, logvar_I = model.encode_I(h)
