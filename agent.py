@@ -212,8 +212,7 @@ class TD3:
 
     def update(self, batch):
         """One TD3 gradient step on a numpy batch from HERBuffer.sample; returns float info."""
-        cfg = self.cfg
-        b = {k: torch.as_tensor(v) for k, v in batch.items()}
+        cfg, b = self.cfg, {k: torch.as_tensor(v) for k, v in batch.items()}
         # Normalise obs / goal with running statistics of the training distribution
         self.obs_norm.update(b["obs"])
         self.goal_norm.update(b["goal"])
@@ -275,8 +274,7 @@ class HERBuffer:
         self.achieved_goal = np.zeros((E, H + 1, goal_dim), np.float32)
         self.action = np.zeros((E, H, action_dim), np.float32)
         self.goal = np.zeros((E, H, goal_dim), np.float32)
-        self.terminated = np.zeros((E, H), np.float32)
-        self.length = np.zeros(E, np.int64)
+        self.terminated, self.length = np.zeros((E, H), np.float32), np.zeros(E, np.int64)
         self.images = None if image_shape is None else np.zeros((E, H + 1, *image_shape), np.uint8)
         self.n_episodes = 0  # episodes ever added; slot of the next one = n_episodes % n_slots
         self._cum = np.zeros(0, np.int64)

@@ -125,8 +125,7 @@ VALID_TOL = 1e-6  # every violation <= this counts as valid (float32 rounding of
 
 
 def cube_rest_z(scene):
-    """Highest cube-centre z that still counts as resting on the table; above it the cube must be
-    held (pick-and-place validity, goals, exploration starts and the physics model all use this)."""
+    """Highest cube-centre z that still counts as resting on the table; above it the cube must be held."""
     return scene["table_z"] + scene["cube_half"] + scene["rest_tol"]
 
 
@@ -148,8 +147,7 @@ PARTS = {"reacher": dict(link1="red", link2="blue", tip="green"), "pusher": dict
 
 
 def part_masks(env_name, images):
-    """(N, 84, 84, 3) uint8 frames -> {part: (N, 84, 84) bool}, the pixels of each part's saturated
-    colour (table, walls, floor and the reacher's base are grey)."""
+    """(N, 84, 84, 3) uint8 frames -> {part: (N, 84, 84) bool}, its saturated colour's pixels (the rest is grey)."""
     R, G, B = np.moveaxis(np.asarray(images).astype(np.int32), -1, 0)
     hue = dict(red=(R > 90) & (R > 1.6 * np.maximum(G, B)), green=(G > 90) & (G > 1.6 * np.maximum(R, B)),
                blue=(B > 90) & (B > 1.6 * np.maximum(R, G)), yellow=(np.minimum(R, G) > 120) & (B < 0.5 * G))
@@ -552,8 +550,7 @@ class Pusher(GoalEnv):
       <geom type="cylinder" pos="0 0 {2 * zc}" size="{rh} {2 * zc}" mass="0" rgba="{_BLUE}"/>
     </body>
     <body name="puck">
-      <joint name="puck_x" type="slide" axis="1 0 0" {drag}/>
-      <joint name="puck_y" type="slide" axis="0 1 0" {drag}/>
+      <joint name="puck_x" type="slide" axis="1 0 0" {drag}/><joint name="puck_y" type="slide" axis="0 1 0" {drag}/>
       <geom name="puck" {ball} size="{rp}" mass="{m}" contype="1" conaffinity="3" group="3"/>
       <geom type="cylinder" pos="0 0 {zc}" size="{rp} {zc}" mass="0" rgba="{_RED}"/>
     </body>
@@ -632,8 +629,7 @@ class PickPlace(GoalEnv):
         walls = "\n".join([
             _walls(s, "wall", s["wall_height"] / 2, f'rgba="{_WALL}"'),  # drawn, no contacts
             _walls(s, "enclosure", eh, f'{fixed} group="3"'),  # collide with the cube, not drawn
-            f'    <geom name="lid" type="box" pos="{cx} {cy} {2 * eh + t}" size="{wx} {wy} {t}" '
-            f'{fixed} group="3"/>'])
+            f'    <geom name="lid" type="box" pos="{cx} {cy} {2 * eh + t}" size="{wx} {wy} {t}" {fixed} group="3"/>'])
         return f"""
 <mujoco model="pickplace">
   <!-- Euler (see pusher); elliptic friction cone and impratio 10 as MuJoCo advises for grasping -->
@@ -668,9 +664,7 @@ class PickPlace(GoalEnv):
   </worldbody>
   <contact><exclude body1="finger_l" body2="finger_r"/></contact>
   <equality><joint joint1="finger_l" joint2="finger_r" polycoef="0 -1 0 0 0" solref="{2 * ts} 1"/></equality>
-  <tendon>
-    <fixed name="opening"><joint joint="finger_r" coef="1"/><joint joint="finger_l" coef="-1"/></fixed>
-  </tendon>
+  <tendon><fixed name="opening"><joint joint="finger_r" coef="1"/><joint joint="finger_l" coef="-1"/></fixed></tendon>
   <actuator>
     <position name="hand_x" joint="hand_x" kp="1" forcerange="-{fr} {fr}"/>
     <position name="hand_y" joint="hand_y" kp="1" forcerange="-{fr} {fr}"/>
@@ -764,8 +758,7 @@ class PickPlace(GoalEnv):
         near_held = np.sum((held - s) ** 2, -1) < np.sum((resting - s) ** 2, -1)
         out = np.where(near_held[:, None], held, resting)
         # A resting cube under the pads: lift the open hand above it (straight up, at its xy)
-        blocked = ~self.is_valid(out) & ~near_held
-        clear = sc["table_z"] + 2 * h + sc["pad_half"][2] + 0.005
+        blocked, clear = ~self.is_valid(out) & ~near_held, sc["table_z"] + 2 * h + sc["pad_half"][2] + 0.005
         out[blocked, 2], out[blocked, 3] = np.maximum(out[blocked, 2], clear), sc["grip_range"][1]
         return out
 
@@ -820,8 +813,7 @@ def collect(env, n, rng, expert, reset_every=100, log=print):
         if i % reset_every == 0:  # a new segment
             env.set_state(_exploration_start(env, rng))
             scripted, goal, sticky, flip = rng.random() < 0.5, env.sample_goal(rng), rng.uniform(-1, 1, A), 0
-            goal_state = env.goal_to_state(goal)
-            now = (env.render(), env.get_state(), env.state_velocity())
+            goal_state, now = env.goal_to_state(goal), (env.render(), env.get_state(), env.state_velocity())
         if not scripted:
             if rng.random() < 0.3:  # sticky: keep the action for ~3 steps on average
                 sticky = rng.uniform(-1, 1, A)

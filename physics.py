@@ -512,8 +512,7 @@ class PickPlaceModel(TaskModel):
     def energy_terms(self, y_t, y_next):
         """hand_speed / grip_speed: per-step displacement within the actuator bounds; cube_lift: the cube's potential
         energy rises only when a closed grip holds it (no other work lifts it): d cube_z <= 0 unless held at t."""
-        s = self.scene
-        d = y_next[:, :7] - y_t[:, :7]
+        s, d = self.scene, y_next[:, :7] - y_t[:, :7]
         _, held, _ = self.grasp(self.to_ode(y_t))
         return {"hand_speed": smooth_hinge(d[:, :3].abs() - SERVO_SLACK * s["hand_step"]).sum(-1),
                 "grip_speed": smooth_hinge(d[:, 3].abs() - SERVO_SLACK * s["grip_step"]),
@@ -550,8 +549,7 @@ class PickPlaceModel(TaskModel):
         grasp_at = cube - off
         a_free = torch.where(
             xy_err > 0.008,
-            torch.where((hand[:, 2:3] < clear_z - 0.01) & (xy_err > 0.02), act(lift_first, open_),
-                        act(above, open_)),
+            torch.where((hand[:, 2:3] < clear_z - 0.01) & (xy_err > 0.02), act(lift_first, open_), act(above, open_)),
             torch.where((grip < 2 * h + 0.02) & (hand[:, 2:3] > grasp_at[:, 2:3] + 0.01), act(hand, open_),
                         torch.where((hand[:, 2:3] - grasp_at[:, 2:3]).abs() > 0.004, act(grasp_at, open_),
                                     act(grasp_at, close))))

@@ -223,8 +223,7 @@ def vae_options(cfg):
 
 # --- Stage 3: goal samplers -------------------------------------------------------------------
 def sir_draw(weights, rng):
-    """Sec. 4.4 step 4: one index drawn with probability proportional to `weights`
-    (sampling-importance-resampling); all-zero weights fall back to a uniform draw."""
+    """Sec. 4.4 step 4 (sampling-importance-resampling): an index drawn with prob. ~ `weights` (uniform if all 0)."""
     w = np.asarray(weights, np.float64)
     w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
     total = w.sum()
@@ -253,7 +252,7 @@ SAMPLER_WEIGHTS = {"PR": lambda P, R: P * R, "P": lambda P, R: P, "R": lambda P,
 
 
 def pirig_goal(model, z_now, n_candidates, horizon, rng, generator, weights="PR"):
-    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps, one goal per row of z_now; weights: step 4's
+    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps, one goal per row of z_now; `weights`: step 4's
     (Config.sampler: P * R, or an ablation's). A goal is a physical state: the candidates draw z_I from the prior and
     keep the current frame's appearance z_E (frames' mu_E are far from N(0, I): a prior z_E paints no valid scene)."""
     B = len(z_now)  # (B, D) current latents
@@ -335,9 +334,8 @@ class GoalSpace:
 
 
 class PIRIGGoals(GoalSpace):
-    """PI-RIG: behaviour goals from Eq. (11), p(z) P(z) R(z | s_t), by Sec. 4.4's four steps, and
-    HER's "env" relabel goals from the same distribution: the last POOL behaviour goals, each an
-    Eq. (11) draw from its episode's start frame (Config.her_env_goals = "prior": N(0, I) as RIG)."""
+    """PI-RIG: behaviour goals from Eq. (11) (pirig_goal) and HER's "env" relabel goals from that distribution: the last
+    POOL behaviour goals, each from its episode's start frame (Config.her_env_goals = "prior": N(0, I) as RIG)."""
 
     POOL = 1000
 
@@ -506,8 +504,8 @@ def image_distance(x, x_goal):
 
 
 def eval_episode(env, space, agent, goal, x_goal, seed):
-    """One deterministic episode toward `goal` (image x_goal) -> (last obs, its info, the agent's last
-    observation and goal, the first obs)."""
+    """One deterministic episode toward `goal` (goal image x_goal) -> (last obs, its info, the
+    agent's last observation, its goal, the first obs)."""
     obs, info = first = env.reset(seed=seed, goal=goal)
     x0 = obs["image"]  # the episode's first frame: CC-RIG's context (ignored by the others)
     z_g, o = space.eval_goal(obs, x_goal, x0), space.observe(obs, x0)
@@ -535,7 +533,7 @@ def evaluate(env, space, agent, eval_goals, seeds):
 
 
 class StateRegressor(nn.Module):
-    """The validity judge's reader: a conv net fitted to real frames' normalised states, sharing nothing with a VAE."""
+    """The validity judge's reader: a conv net fitted to real frames' normalised states, independent of every VAE."""
 
     def __init__(self, state_mean, state_std):
         super().__init__()
@@ -658,9 +656,8 @@ def accept_rate(judge, env, images):
 
 
 def validity_judge(env, cfg, log=print):
-    """The judge of (env, seed), trained once on its own exploration frames (seeded apart from the
-    methods' data, in short segments of 10 steps for many different states) and calibrated on every 5th
-    frame of another exploration of 2000 frames in 20 segments, as the methods' data; cached."""
+    """The judge of (env, seed), trained once on its own exploration frames (short segments of 10 steps: many states)
+    and calibrated on every 5th of 2000 frames of another exploration, segmented as the methods' data; cached."""
     name = f"judge_{env.name}_{cfg.judge_frames}+calib_{cfg.regressor_epochs}.pt"
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, name)
 
@@ -808,10 +805,9 @@ def run_episode(env, space, agent, k, obs, rng, random_steps=0):
 
 def epoch_line(tag, row, eta, epochs):
     """The progress line of one epoch (row: one row of progress.csv)."""
-    return (f"[{tag}] epoch {row['epoch']}/{epochs} | env steps {row['env_steps']} | "
-            f"{row['steps_per_s']:.0f} steps/s | object {row['object_distance']:.4f} | "
-            f"hand {row['hand_distance']:.4f} | vae {row['vae_distance']:.3f} | "
-            f"image {row['image_distance']:.2f} | success {row['success']:.2f} | ETA {eta:.0f} s")
+    return (f"[{tag}] epoch {row['epoch']}/{epochs} | env steps {row['env_steps']} | {row['steps_per_s']:.0f} steps/s"
+            f" | object {row['object_distance']:.4f} | hand {row['hand_distance']:.4f} | vae {row['vae_distance']:.3f}"
+            f" | image {row['image_distance']:.2f} | success {row['success']:.2f} | ETA {eta:.0f} s")
 
 
 def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):

@@ -46,8 +46,7 @@ LOG_2PI = math.log(2.0 * math.pi)
 # Decoder noise of p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]: a puck moved by one pixel (~30 pixel values changing
 # by ~0.5) costs ~400 nats, far above the few nats the KL charges per latent: small objects stay in the code.
 SIGMA_X = 0.1
-# Soft-argmax temperature of the beta-VAE's / CC-VAE's ConvEncoder (scaled=True), see ConvEncoder
-KEYPOINT_TEMP = 20.0
+KEYPOINT_TEMP = 20.0  # Soft-argmax temperature of the beta-VAE's / CC-VAE's ConvEncoder (scaled=True), see ConvEncoder
 # beta of Eqs. (3)-(4), beta-VAE and CC-VAE: a pixel's squared error weighs 1/(2 sigma_x^2 beta) = 5 per KL
 # nat; rlkit's RIG pusher (10/128, Bernoulli over 48x48x3) about 8 per object pixel.
 BETA = 10.0
@@ -551,13 +550,11 @@ def label_regression_loss(mu_I, z_I_star):
 
 
 def physics_loss(model, z_I, mu_I_t, mu_I_next, action):
-    """Physics loss P_tau of Alg. 1, line 7 -> (loss, info), from physics.py; every term reaches f_I^theta
-    on labelled and unlabelled frames alike:
+    """Physics loss P_tau of Alg. 1, line 7 -> (loss, info), from physics.py; each term reaches f_I^theta on all frames:
       w_constraint * constraint_loss(f_I^theta(z_I)), named violations of the decoded state, z_I ~ q;
     + w_ode * ||f_I^theta(mu_I(x_{t+1})) - RK4(f_I^theta(mu_I(x_t)), a_t)||^2 on real consecutive frames,
       each component over its data std so that puck, hand and joints weigh alike (ode_consistency_loss);
-    + w_energy * energy_loss on the same pairs, Sec. 4.3's conservation-law bounds (joint or hand speed
-      within the actuator's step; puck no farther than the hand pushing it; cube rising only when held)."""
+    + w_energy * energy_loss on the same pairs: Sec. 4.3's conservation-law bounds (the tasks' energy_terms)."""
     ph, f = model.physics, model.decoder.f_I_theta
     y_t, y_next = f(mu_I_t), f(mu_I_next)
     constraint = physics_module.constraint_loss(ph, f(z_I))
@@ -628,8 +625,7 @@ def prepare_data(data, labelled_fraction: float = 0.1, seed: int = 0):
     """Add `labelled` (a fixed random labelled_fraction of frames keep their state label) and `x0`
     (index of the first frame of each frame's episode, for CC-VAE) to an envs.collect dict."""
     data = dict(data)
-    n = len(data["image"])
-    rng = np.random.default_rng(seed)
+    n, rng = len(data["image"]), np.random.default_rng(seed)
     if "labelled" not in data:
         data["labelled"] = np.zeros(n, bool)
         data["labelled"][rng.choice(n, max(1, int(round(labelled_fraction * n))), replace=False)] = True
@@ -693,13 +689,11 @@ WARMUP_HOLD, WARMUP_STEPS = 100, 200
 
 
 def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print, seed: int = 0):
-    """Adam on model.loss over prepared data -> history (one dict per epoch, logged with images/s).
-    A BetaVAE / ConditionalVAE trains on after `epochs` until its KL warm-up is done (WARMUP_HOLD +
-    WARMUP_STEPS steps); the last row records vae_check's `collapsed` on 500 training frames (logged)."""
+    """Adam on model.loss over `data` -> history (a dict per epoch, logged); a BetaVAE / ConditionalVAE trains on past
+    `epochs` until its KL warm-up is done; the last row holds vae_check's `collapsed` on 500 training frames."""
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
-    rng = np.random.default_rng(seed)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    rng, opt = np.random.default_rng(seed), torch.optim.Adam(model.parameters(), lr=lr)
     history, t_start, steps, epoch = [], time.time(), 0, 0
     warm_up = isinstance(model, (BetaVAE, ConditionalVAE))
     model.train()
