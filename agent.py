@@ -16,7 +16,6 @@ References
 """
 import copy
 import dataclasses
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -26,7 +25,7 @@ import torch.nn as nn
 # --------------------------------------------------------------------------- config
 def arg(default, help):
     """A dataclass field with its one-line help (metadata["help"], shown by a CLI's --help)."""
-    return field(default=default, metadata=dict(help=help))
+    return dataclasses.field(default=default, metadata=dict(help=help))
 
 
 def add_config_args(parser, cls, prefix=""):
@@ -57,7 +56,7 @@ def config_from_args(args, cls, prefix=""):
     return cls(**kw)
 
 
-@dataclass
+@dataclasses.dataclass
 class TD3Config:
     """TD3 + HER hyperparameters; sources in brackets. Sizes are chosen for a CPU thread: 128x128
     nets update about twice as fast as 256x256 and three times as fast as rlkit's 400x300 at batch
@@ -107,19 +106,17 @@ class Normalizer(nn.Module):
     def __init__(self, dim, clip=100.0, eps=1e-2):
         super().__init__()
         self.clip, self.eps = clip, eps
-        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
-        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
-        self.register_buffer("m2", torch.zeros(dim, dtype=torch.float64))
+        for name, shape in (("count", ()), ("mean", dim), ("m2", dim)):
+            self.register_buffer(name, torch.zeros(shape, dtype=torch.float64))
 
     @torch.no_grad()
     def update(self, x):
         """Merge the batch moments of x (B, dim) into the running ones (Chan et al.'s formula)."""
         x = x.detach().to(torch.float64)
         n_b, mean_b = x.shape[0], x.mean(0)
-        m2_b = ((x - mean_b) ** 2).sum(0)
         n, delta = self.count + n_b, mean_b - self.mean
         self.mean += delta * n_b / n
-        self.m2 += m2_b + delta ** 2 * self.count * n_b / n
+        self.m2 += ((x - mean_b) ** 2).sum(0) + delta ** 2 * self.count * n_b / n  # m2_b + correction
         self.count.copy_(n)
 
     def forward(self, x):
@@ -138,11 +135,9 @@ def td3_backup(next_x, reward, done, pi_targ, q1_targ, q2_targ, gamma, target_no
     terminal only: a time-limit cut must bootstrap (done = 0). eps: given (tests) or torch's global RNG."""
     with torch.no_grad():
         a_targ = pi_targ(next_x)
-        eps = torch.randn_like(a_targ) if eps is None else eps
-        epsilon = (target_noise * eps).clamp(-noise_clip, noise_clip)
+        epsilon = (target_noise * (torch.randn_like(a_targ) if eps is None else eps)).clamp(-noise_clip, noise_clip)
         a2 = (a_targ + epsilon).clamp(-1.0, 1.0)  # the target action clipped to the action box
-        q_pi_targ = torch.min(q1_targ(next_x, a2), q2_targ(next_x, a2))
-        return reward + gamma * (1.0 - done) * q_pi_targ
+        return reward + gamma * (1.0 - done) * torch.min(q1_targ(next_x, a2), q2_targ(next_x, a2))
 
 
 def critic_loss(batch, q1, q2, pi_targ, q1_targ, q2_targ, gamma, target_noise, noise_clip, eps=None):
@@ -263,17 +258,13 @@ class HERBuffer:
         f = np.asarray(fractions, dtype=np.float64)
         if f.shape != (3,) or (f < 0).any() or abs(f.sum() - 1.0) > 1e-6:
             raise ValueError(f"fractions must be 3 non-negative shares summing to 1, got {fractions}")
-        if env_goal_sampler is None:
-            f = np.array([f[0], 0.0, f[2]]) / (f[0] + f[2])
-        self.fractions = f
+        self.fractions = f if env_goal_sampler is not None else np.array([f[0], 0.0, f[2]]) / (f[0] + f[2])
         self.obs_dim, self.goal_dim, self.action_dim, self.horizon = obs_dim, goal_dim, action_dim, horizon
         self.reward_fn, self.env_goal_sampler = reward_fn, env_goal_sampler
         self.n_slots = max(1, capacity // horizon)
         H, E = horizon, self.n_slots
-        self.obs = np.zeros((E, H + 1, obs_dim), np.float32)
-        self.achieved_goal = np.zeros((E, H + 1, goal_dim), np.float32)
-        self.action = np.zeros((E, H, action_dim), np.float32)
-        self.goal = np.zeros((E, H, goal_dim), np.float32)
+        self.obs, self.achieved_goal = (np.zeros((E, H + 1, d), np.float32) for d in (obs_dim, goal_dim))
+        self.action, self.goal = (np.zeros((E, H, d), np.float32) for d in (action_dim, goal_dim))
         self.terminated, self.length = np.zeros((E, H), np.float32), np.zeros(E, np.int64)
         self.images = None if image_shape is None else np.zeros((E, H + 1, *image_shape), np.uint8)
         self.n_episodes = 0  # episodes ever added; slot of the next one = n_episodes % n_slots

@@ -164,8 +164,7 @@ def _look_at(pos, target):
     fwd = np.subtract(target, pos) / np.linalg.norm(np.subtract(target, pos))
     right = np.cross(fwd, (0.0, 0.0, 1.0))
     right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    return _f(np.concatenate([right, up]))
+    return _f(np.concatenate([right, np.cross(right, fwd)]))  # right, up
 
 
 def _walls(s, name, half_z, attrs):
@@ -370,8 +369,7 @@ class GoalEnv:
         return {k: float(x[0]) for k, x in v.items()} if s.ndim == 1 else v
 
     def is_valid(self, state):
-        v = self.violations(state)
-        ok = np.all([np.asarray(x) <= VALID_TOL for x in v.values()], axis=0)
+        ok = np.all([np.asarray(x) <= VALID_TOL for x in self.violations(state).values()], axis=0)
         return bool(ok) if np.ndim(ok) == 0 else ok
 
     def nearest_valid(self, states):
@@ -815,9 +813,7 @@ def collect(env, n, rng, expert, reset_every=100, log=print):
             scripted, goal, sticky, flip = rng.random() < 0.5, env.sample_goal(rng), rng.uniform(-1, 1, A), 0
             goal_state, now = env.goal_to_state(goal), (env.render(), env.get_state(), env.state_velocity())
         if not scripted:
-            if rng.random() < 0.3:  # sticky: keep the action for ~3 steps on average
-                sticky = rng.uniform(-1, 1, A)
-            a = sticky
+            a = sticky = rng.uniform(-1, 1, A) if rng.random() < 0.3 else sticky  # sticky: kept ~3 steps on average
         else:
             if rng.random() < 0.02 or env._distances(env.goal_of(now[1]), goal)[0] < 0.02:  # reached: next
                 goal = env.sample_goal(rng)

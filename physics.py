@@ -41,8 +41,7 @@ def rk4_step(f, y, u, h):
 def rk4(f, y0, u, h, steps):
     """RK4 rollout over `steps` steps of size h, the functional F of Eq. (5): the final state (B, D).
     u is either constant, shape (B, A), or one control per step, shape (steps, B, A)."""
-    y = y0
-    per_step = torch.is_tensor(u) and u.dim() == y0.dim() + 1
+    y, per_step = y0, torch.is_tensor(u) and u.dim() == y0.dim() + 1
     for i in range(steps):
         y = rk4_step(f, y, u[i] if per_step else u, h)
     return y
@@ -84,8 +83,7 @@ def smooth_abs(x, eps=1e-4):
 
 def box_excess(p, low, high):
     """Distance from points p (B, D) to the box [low, high], 0 inside (env _box_excess; finite gradient)."""
-    out = torch.maximum(low - p, p - high).clamp(min=0.0)
-    return safe_norm(out, eps=1e-6) - 1e-6
+    return safe_norm(torch.maximum(low - p, p - high).clamp(min=0.0), eps=1e-6) - 1e-6
 
 
 def box_overlap(c1, h1, c2, h2):
@@ -320,8 +318,7 @@ class PusherModel(TaskModel):
         n, pen = d / dist[:, None], s["hand_radius"] + s["puck_radius"] - dist
         gate = torch.sigmoid(K_PUSH * pen)
         speed = gate * (softplus((hand_dot * n).sum(-1), BETA_V) + K_PEN * smooth_hinge(pen))
-        lo, hi = self.puck_box(y)
-        puck_dot = limit_stop(puck, speed[:, None] * n, lo, hi, K_LIMIT)
+        puck_dot = limit_stop(puck, speed[:, None] * n, *self.puck_box(y), K_LIMIT)
         # A puck blocked by a wall blocks the hand: remove the hand's approach speed relative to it.
         approach = softplus(((hand_dot - puck_dot) * n).sum(-1), BETA_V)
         hand_dot = hand_dot - (gate * approach)[:, None] * n
@@ -409,14 +406,11 @@ class PickPlaceModel(TaskModel):
         """Append the cube's velocity (from `velocity` = d(state)/dt, else 0: at rest)."""
         if state.shape[-1] == self.ode_dim:
             return state
-        v = velocity[:, 4:7] if velocity is not None else torch.zeros_like(state[:, :3])
-        return torch.cat([state, v], -1)
+        return torch.cat([state, velocity[:, 4:7] if velocity is not None else torch.zeros_like(state[:, :3])], -1)
 
     def cube_rel(self, y):
         """(B, 3) cube centre minus its grasped position hand + (0, 0, grasp_offset)."""
-        off = torch.zeros_like(y[:1, :3])
-        off[:, 2] = self.scene["grasp_offset"]
-        return y[:, 4:7] - y[:, :3] - off
+        return y[:, 4:7] - y[:, :3] - y.new_tensor([0.0, 0.0, self.scene["grasp_offset"]])
 
     def grasp(self, y):
         """Smooth indicators (B,) of the cube lying between the pads and of a closed grasp (held
@@ -502,8 +496,7 @@ class PickPlaceModel(TaskModel):
         for part, (c, half) in self.parts(y).items():
             v[f"{part}_cube_overlap"] = smooth_hinge(box_overlap(c, half, cube, cube_half) - tol)
         # Above its resting height the cube must be held: centred between closed pads.
-        rel = self.cube_rel(y)
-        hold = torch.cat([smooth_hinge(rel.abs() - self.c("hold_tol", y)),
+        hold = torch.cat([smooth_hinge(self.cube_rel(y).abs() - self.c("hold_tol", y)),
                           smooth_hinge((grip - 2 * h).abs() - s["grip_hold_tol"])[:, None]], -1)
         lifted = smooth_hinge(cube[:, 2] - envs.cube_rest_z(s))
         v["cube_unsupported"] = torch.minimum(lifted, safe_norm(hold, eps=1e-6) - 1e-6)
@@ -530,10 +523,7 @@ class PickPlaceModel(TaskModel):
         _, held, rel = self.grasp(y)
         held = (held > 0.5)[:, None]
         open_, close = torch.ones_like(grip), -torch.ones_like(grip)
-
-        def act(target, g):
-            return torch.cat([_toward(target, hand, step), g], -1)
-
+        act = lambda target, g: torch.cat([_toward(target, hand, step), g], -1)  # noqa: E731  [hand to target, grip]
         # Holding: carry (high enough to clear the table while far), release on a table goal.
         carry = cube_goal - off - rel
         far_xy = safe_norm(cube[:, :2] - cube_goal[:, :2])[:, None]
@@ -556,8 +546,7 @@ class PickPlaceModel(TaskModel):
         # Done: lift straight up out of the way first, then go to the hand goal (open).
         leave = (hand[:, 2:3] < clear_z - 0.005) & (xy_err < 0.03)
         a_done = torch.where(leave, act(lift_first, open_), act(y_goal[:, :3], open_))
-        a_free = torch.where(done, a_done, a_free)
-        return torch.where(held, a_held, a_free)
+        return torch.where(held, a_held, torch.where(done, a_done, a_free))
 
 
 PHYSICS = {"reacher": ReacherModel(), "pusher": PusherModel(), "pickplace": PickPlaceModel()}
@@ -570,9 +559,7 @@ def ode_consistency_loss(model, y_t, u_t, y_next, scale=None):
     (len(z_index),) divides each component (the data std) so metres and radians weigh alike; else in m^2 / rad^2."""
     Z = model.z_index
     err = model.step(model.to_ode(y_t), u_t)[:, Z] - model.to_ode(y_next)[:, Z]
-    if scale is not None:
-        err = err / scale
-    return err.pow(2).sum(-1).mean()
+    return (err if scale is None else err / scale).pow(2).sum(-1).mean()
 
 
 def constraint_loss(model, y):

@@ -54,8 +54,7 @@ BETA = 10.0
 
 def as_image_tensor(x) -> torch.Tensor:
     """Accept (B,84,84,3) uint8 numpy/torch or (B,3,84,84) float; return (B,3,84,84) float32 in [0,1]."""
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(np.ascontiguousarray(x))
+    x = torch.from_numpy(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else x
     x = x.unsqueeze(0) if x.dim() == 3 else x
     if x.dtype == torch.uint8:  # (B, 84, 84, 3) uint8 -> (B, 3, 84, 84) float32 in [0, 1]
         return x.permute(0, 3, 1, 2).float().div_(255.0)
@@ -159,8 +158,7 @@ def fit_mean_image(model, images, max_frames: int = 2000):
 
 def reparameterize(mu, logvar, generator=None):
     """z = mu + sigma * eps, eps ~ N(0, I) (Kingma & Welling 2014)."""
-    eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
-    return mu + torch.exp(0.5 * logvar) * eps
+    return mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
 
 
 # --- Loss terms shared by every VAE ----------------------------------------------------------
@@ -177,8 +175,7 @@ def gaussian_kl(mu, logvar, mu_p=None, logvar_p=None):
     KL term of Eqs. (3), (4), (8), (9); the prior defaults to p(z) = N(0, I)."""
     mu_p = torch.zeros_like(mu) if mu_p is None else mu_p
     logvar_p = torch.zeros_like(logvar) if logvar_p is None else logvar_p
-    kl = 0.5 * (logvar_p - logvar + (logvar.exp() + (mu - mu_p).pow(2)) / logvar_p.exp() - 1.0)
-    return kl.sum(-1)
+    return 0.5 * (logvar_p - logvar + (logvar.exp() + (mu - mu_p).pow(2)) / logvar_p.exp() - 1.0).sum(-1)
 
 
 def std_normal_log_prob(z):
@@ -287,8 +284,7 @@ class ConditionalVAE(ImageVAE):
     def sample_prior(self, x0, generator=None):
         """One latent [z ~ N(0, I), c(x0)] per context frame x0."""
         mu_c = self.context_dist(x0)[0]  # (B, context_dim)
-        z = torch.randn(mu_c.shape[0], self.z_dim, generator=generator)
-        return torch.cat([z, mu_c], 1)  # (B, z_dim + context_dim)
+        return torch.cat([torch.randn(mu_c.shape[0], self.z_dim, generator=generator), mu_c], 1)  # (B, latent_dim)
 
     def loss(self, batch):
         x, x0 = as_image_tensor(batch["image"]), as_image_tensor(batch["x0"])
@@ -325,10 +321,8 @@ class AffineState(nn.Module):
 
     def __init__(self, state_mean, state_std):
         super().__init__()
-        n = len(state_mean)
-        self.linear = nn.Linear(n, n)
-        nn.init.eye_(self.linear.weight)
-        nn.init.zeros_(self.linear.bias)
+        self.linear = nn.Linear(len(state_mean), len(state_mean))
+        nn.init.eye_(self.linear.weight), nn.init.zeros_(self.linear.bias)
         self.register_buffer("state_mean", torch.as_tensor(np.asarray(state_mean), dtype=torch.float32))
         self.register_buffer("state_std", torch.as_tensor(np.asarray(state_std), dtype=torch.float32))
 
@@ -362,10 +356,8 @@ class PhysicsLayer(nn.Module):
 
     def project(self, points):
         """(B, K, 3) world -> (B, K, 2) pixel (column u, row v)."""
-        homog = torch.cat([points, torch.ones_like(points[..., :1])], -1)  # (B, K, 4)
-        uvw = homog @ self.P.T  # (B, K, 3)
-        w = uvw[..., 2:].clamp_min(1e-6)  # a point behind the camera would flip: clamp
-        return uvw[..., :2] / w  # (B, K, 2)
+        uvw = torch.cat([points, torch.ones_like(points[..., :1])], -1) @ self.P.T  # (B, K, 4) -> (B, K, 3)
+        return uvw[..., :2] / uvw[..., 2:].clamp_min(1e-6)  # (B, K, 2); a point behind the camera would flip: clamp
 
     def keypoint_maps(self, pixels):
         """(B, K, 2) pixels -> (B, K, H, W) Gaussian heat maps."""
@@ -380,15 +372,12 @@ class PhysicsLayer(nn.Module):
         g = torch.stack(torch.meshgrid(self.grid, self.grid, indexing="xy"), -1)  # (H, W, 2): column, row
         ab = b - a
         t = (((g - a) * ab).sum(-1) / ab.pow(2).sum(-1).clamp_min(1e-6)).clamp(0, 1)  # (B, L, H, W)
-        d2 = (g - a - t[..., None] * ab).pow(2).sum(-1)
-        return torch.exp(-d2 / (2.0 * self.sigma_px ** 2))
+        return torch.exp(-(g - a - t[..., None] * ab).pow(2).sum(-1) / (2.0 * self.sigma_px ** 2))  # d^2 to the link
 
     def forward(self, y_ode):
         pixels = self.project(self.physics.forward_kinematics(y_ode))  # (B, K, 3) world -> (B, K, 2)
         maps = self.keypoint_maps(pixels)
-        if self.links:
-            maps = torch.cat([maps, self.link_maps(pixels)], 1)  # (B, K + L, H, W)
-        return maps
+        return torch.cat([maps, self.link_maps(pixels)], 1) if self.links else maps  # (B, K + L, H, W)
 
 
 class Renderer(nn.Module):
@@ -415,8 +404,7 @@ class Renderer(nn.Module):
 
     def forward(self, maps, z_E):
         h0 = F_nn.pixel_unshuffle(maps, 2)  # (B, M, 84, 84) -> (B, 4M, 42, 42), M maps
-        zmap = z_E[:, :, None, None].expand(-1, -1, *h0.shape[2:])  # (B, dim_E) -> (B, dim_E, 42, 42)
-        h0 = torch.cat([h0, zmap], 1)  # (B, 4M + dim_E, 42, 42)
+        h0 = torch.cat([h0, z_E[:, :, None, None].expand(-1, -1, *h0.shape[2:])], 1)  # (B, 4M + dim_E, 42, 42)
         h1 = F_nn.relu(self.down1(h0))
         h2 = F_nn.relu(self.down2(h1))
         h2 = F_nn.relu(self.mid(h2)) + h2
@@ -442,8 +430,7 @@ class P3Decoder(nn.Module):
             return self.renderer(self.physics_layer(self.physics.rollout(y, action, k)), z_E)
         y_ode = self.physics.rollout(y, action, 0)
         y_both = torch.cat([y_ode, self.physics.step(y_ode, action)], 0)  # (2B, ode_dim): k = 0 and k = 1
-        x_both = self.renderer(self.physics_layer(y_both), torch.cat([z_E, z_E], 0))  # (2B, 3, 84, 84)
-        return x_both.chunk(2, 0)
+        return self.renderer(self.physics_layer(y_both), torch.cat([z_E, z_E], 0)).chunk(2, 0)  # (2B, 3, 84, 84) halves
 
 
 class P3VAE(ImageVAE):
@@ -596,8 +583,7 @@ def p3vae_objective(model, batch):
         terms.update(U=U, **U_info)
     # Alg. 1, l.7: physics loss on z_I ~ q(z_I|x) and on consecutive real frames (x_t, x_{t+1})
     mu_I_next = model.encode_I(model.encoder(x1))[0]
-    z_I = reparameterize(mu_I, logvar_I)
-    phys, phys_info = physics_loss(model, z_I, mu_I, mu_I_next, a)
+    phys, phys_info = physics_loss(model, reparameterize(mu_I, logvar_I), mu_I, mu_I_next, a)
     loss = loss + phys
     return loss, {**{k: v.mean().item() for k, v in terms.items()}, **phys_info, "loss": loss.item()}
 
