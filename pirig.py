@@ -421,7 +421,10 @@ class SkewFitGoals(GoalSpace):
         """p^(x) of a random subset of the stored frames -> skewed weights over that pool."""
         idx = buffer.frame_index()
         pick = self.rng.choice(len(idx), min(self.cfg.skew_pool, len(idx)), replace=False)
-        self.pool = buffer.images[idx[pick, 0], idx[pick, 1]]  # (P, 84, 84, 3) uint8
+        self.score_pool(buffer.images[idx[pick, 0], idx[pick, 1]])
+
+    def score_pool(self, pool):
+        self.pool = pool  # (P, 84, 84, 3) uint8
         log_p = np.concatenate([vae.skew_log_p(self.model, self.pool[i:i + 256], K=self.cfg.skew_K).numpy()
                                 for i in range(0, len(self.pool), 256)])
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
@@ -831,6 +834,27 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
         save_pairs(images, renders, valid, os.path.join(out_dir, "imagined_goals.png"))
         save_pairs(real, recon, recon_valid, os.path.join(out_dir, "reconstructions.png"))
     return out
+
+
+def rejudge(run_dir, cache_dir, log=print):
+    """A finished run's goal validity again under this code's judge (cached in cache_dir, with the data), from its saved
+    VAE, no RL: updates final.json and the pictures. Skew-Fit scores exploration frames (its replay pool isn't saved)."""
+    with open(os.path.join(run_dir, "final.json")) as f:
+        final = json.load(f)
+    c = {k: v for k, v in final["config"].items() if k in Config.__dataclass_fields__}
+    cfg = Config(**{**c, "td3": TD3Config(**c["td3"]), "cache_dir": cache_dir})
+    method, env, seeds = final["method"], envs.make(final["env"]), seeds_of(cfg)
+    data = collect_dataset(env, cfg)
+    model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], **vae_options(cfg))
+    model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
+    space = GOAL_SPACES[method](env, model.eval(), cfg, np.random.default_rng(seeds.run),
+                                torch.Generator().manual_seed(seeds.run))
+    if isinstance(space, SkewFitGoals):
+        space.score_pool(data["image"][space.rng.choice(len(data["image"]), cfg.skew_pool, replace=False)])
+    final.update(goal_validity_rate(env, space, data, cfg, run_dir, f"{method}/{env.name}/seed{cfg.seed}", log))
+    write_atomic(os.path.join(run_dir, "final.json"), json.dumps(final, indent=1))
+    env.close()
+    return final
 
 
 # --- The command line (plumbing) ---------------------------------------------------------------

@@ -6,6 +6,7 @@
     python run_all.py --ablations --budget medium --envs reacher pusher  # PI-RIG's parts switched off
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
+    python run_all.py --rejudge --out DIR     # the goal validity of DIR's runs again, under this code's judge
 
 Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt, imagined_goals.png,
 reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the data and the validity judge every method of that
@@ -392,6 +393,7 @@ def parse_args(argv):
     p.add_argument("--out", default=None, help="results folder (default: results, --quick: results_quick)")
     p.add_argument("--shard", type=parse_shard, default=(0, 1), help="i/n: run only the i-th of n slices of the runs")
     p.add_argument("--report-only", action="store_true", help="only aggregate the finished runs under --out")
+    p.add_argument("--rejudge", action="store_true", help="re-judge the runs under --out from their saved VAEs (no RL)")
     args = p.parse_args(argv)
     if args.workers < 1:
         p.exit(2, "run_all.py: --workers must be >= 1\n")
@@ -407,7 +409,10 @@ def parse_args(argv):
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill = Ctrl-C: the workers stop too
-    if not args.report_only:
+    for d in sorted(glob.glob(os.path.join(args.out, "*", "*", "seed*", "vae.pt"))) if args.rejudge else []:
+        env_name, _, seed = d.split(os.sep)[-4:-1]  # OUT/<env>/<method>/seed<k>/vae.pt: a latent method's run
+        pirig.rejudge(os.path.dirname(d), os.path.join(args.out, env_name, "_shared", seed), lambda m: print(m, flush=True))
+    if not (args.report_only or args.rejudge):
         runs = shard(plan(args.envs, args.methods, args.seeds), *args.shard)
         print(f"{len(runs)} run(s), budget '{args.budget}', {args.workers} worker(s), results in {args.out}/")
         t0 = time.time()

@@ -1221,6 +1221,11 @@ def test_every_method_runs_end_to_end(method, tmp_path, shared_cache):
     for name in ("final.json", "agent.pt"):
         assert os.path.exists(tmp_path / name)
     assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]  # atomic writes leave no temp files
+    if method != "oracle":  # re-judged from its saved VAE: the same reconstructions, the same verdicts on them
+        recon = (tmp_path / "reconstructions.png").read_bytes()
+        again = pirig.rejudge(str(tmp_path), shared_cache, log=lambda s: None)
+        assert (tmp_path / "reconstructions.png").read_bytes() == recon
+        assert again["recon_accept"] == final["recon_accept"] and 0.0 <= again["goal_validity_rate"] <= 1.0
 
 
 def test_zero_epochs_trains_only_the_vae_and_draws_it(tmp_path, shared_cache):
