@@ -401,7 +401,7 @@ def parse_args(argv):
         p.exit(2, "run_all.py: --epochs must be >= 1\n")
     args.methods = ["pirig", *ABLATIONS] if args.ablations else args.methods
     args.budget = args.budget or ("quick" if args.quick else "default")
-    args.seeds = args.seeds if args.seeds is not None else ([0, 1, 2] if args.budget == "default" else [0])
+    args.seeds = args.seeds if args.seeds is not None else ([0] if args.budget == "quick" else [0, 1, 2])
     args.out = args.out or ("results" if args.budget == "default" else f"results_{args.budget}")
     return args
 

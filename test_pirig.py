@@ -1572,6 +1572,11 @@ def test_bad_arguments_exit_with_one_line(argv, needle, capsys):
     assert needle in err and "\n" not in err and "Traceback" not in err
 
 
+def test_every_budget_but_quick_runs_three_seeds_by_default():
+    assert [run_all.parse_args(a).seeds for a in ([], ["--budget", "medium"], ["--quick"])] == [[0, 1, 2]] * 2 + [[0]]
+    assert run_all.parse_args(["--budget", "medium", "--seeds", "4"]).seeds == [4]
+
+
 def test_report_only_on_another_folder(tmp_path):
     # a hand-made finished run in a fresh folder: the report reads plain files only
     d = tmp_path / "elsewhere" / "reacher" / "oracle" / "seed3"
