@@ -48,8 +48,7 @@ class Config:
     n_collect: int = arg(10_000, "frames of exploration data for VAE training (RIG: 10k)")
     labelled_fraction: float = arg(0.1, "share of frames keeping their simulator state z_I* (Eq. 8)")
     vae_epochs: int = arg(12, "passes of PI-RIG's p3-VAE over the collected frames")
-    beta_vae_epochs: int = arg(48, "passes of the beta-VAE / CC-VAE (RIG, Skew-Fit, CC-RIG): on 10k pusher frames "
-                               "their prior samples show the hand from ~24 on")
+    beta_vae_epochs: int = arg(48, "passes of the beta- / CC-VAE (RIG, Skew-Fit, CC-RIG); the pusher's hand shows from ~24")
     vae_batch: int = arg(64, "VAE minibatch")
     dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims")
     epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch; 0: the VAE and its pictures only")
@@ -497,8 +496,7 @@ def evaluation_goals(env, cfg):
     """The fixed evaluation goals and their images, the same for every method of one seed."""
     rng = np.random.default_rng(list(seeds_of(cfg).eval_goals))
     goals = np.stack([env.sample_goal(rng) for _ in range(cfg.eval_goals)])
-    images = np.stack([env.render_goal(g) for g in goals])  # (E, 84, 84, 3) uint8
-    return goals, images
+    return goals, np.stack([env.render_goal(g) for g in goals])  # images (E, 84, 84, 3) uint8
 
 
 def image_distance(x, x_goal):
@@ -579,11 +577,13 @@ def band_pass(images, fine=2.0, coarse=8.0):
 
 
 @torch.no_grad()
-def render_compare(judge, env, images, sweeps=5):
+def render_compare(judge, env, images, sweeps=5, start=None, valid=True):
     """Render-and-compare: the valid simulator state that best explains each image, and how well -> (distances (B,),
-    renders (B, 84, 84, 3) uint8). Start from the judge's reading moved to the nearest valid state (env.nearest_valid);
-    refine it by coordinate descent on the distance, steps from 2x the regressor's error on new frames per component,
-    halved each sweep. Distance: L2 between image and render after band_pass (judge_accepts gives the verdict)."""
+    renders (B, 84, 84, 3) uint8, states). Start from `start` or the judge's reading, moved to the nearest valid state
+    (env.nearest_valid); refine it by coordinate descent on the distance, steps from 2x the regressor's error on new
+    frames per component, halved each sweep. Distance: L2 between image and render after band_pass. valid=False: over
+    states of any kind, nothing projected (a puck inside the hand, a joint past its limit)."""
+    project = env.nearest_valid if valid else (lambda s: np.asarray(s, np.float32))
     target = torch.cat([band_pass(images[i:i + 256]) for i in range(0, len(images), 256)])
 
     def score(states, rows):
@@ -592,27 +592,25 @@ def render_compare(judge, env, images, sweeps=5):
                        for i in range(0, len(r), 256)])
         return d.numpy(), r
 
-    states = env.nearest_valid(judge["model"].predict(images))
+    states = project(judge["model"].predict(images) if start is None else start)
     d, renders = score(states, np.arange(len(states)))
     step = 2.0 * np.array(list(judge["error"].values()), np.float32)
     for k in range(sweeps):
         for j, sign in [(j, sg) for j in range(env.state_dim) for sg in (1, -1)]:
-            cand = states.copy()
-            cand[:, j] += sign * step[j] * 2.0 ** (1 - k)
-            cand = env.nearest_valid(cand)
+            cand = project(states + sign * step[j] * 2.0 ** (1 - k) * np.eye(env.state_dim, dtype=np.float32)[j])
             rows = np.flatnonzero(np.abs(cand - states).max(1) > 1e-7)  # the projection may undo a step
             if len(rows):
                 dc, rc = score(cand, rows)
                 won = dc < d[rows]
                 better = rows[won]
                 states[better], renders[better], d[better] = cand[better], rc[won], dc[won]
-    return d, renders
+    return d, renders, states
 
 
 def train_state_regressor(data, calib, env, cfg, log=print):
     """The validity judge of one (env, seed): a state regressor fitted on the frames of `data`, and tau,
-    the 95th percentile of render_compare's distance on half of `calib`, real frames of a separately
-    seeded exploration (no method sets tau, and the regressor has seen none of them) -> dict(model,
+    the 95th percentile of validity_gap on half of `calib`, real frames of a separately seeded
+    exploration (no method sets tau, and the regressor has seen none of them) -> dict(model,
     tau, error per state component, acceptance of calib's other half and of the empty scene)."""
     seed_everything(seeds_of(cfg).judge)
     rng = np.random.default_rng(seeds_of(cfg).judge)
@@ -633,24 +631,32 @@ def train_state_regressor(data, calib, env, cfg, log=print):
     err = np.abs(model.eval().predict(calib["image"][:half]) - calib["state"][:half]).mean(0)
     names = envs.SCENE[env.name]["state_names"]
     judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)})
-    judge["tau"] = float(np.quantile(render_compare(judge, env, calib["image"][:half])[0], 0.95))
+    judge["tau"] = float(np.quantile(validity_gap(judge, env, calib["image"][:half])[0], 0.95))
     judge.update(real_accept=accept_rate(judge, env, calib["image"][half:]),
                  empty_accept=accept_rate(judge, env, env.render_empty()[None]))
     log(f"[validity judge] {cfg.regressor_epochs} epochs in {time.time() - t0:.0f} s | mean abs error on new "
-        "frames " + " ".join(f"{k} {e:.4f}" for k, e in zip(names, err)) + f" | tau {judge['tau']:.2f} | accepts "
+        "frames " + " ".join(f"{k} {e:.4f}" for k, e in zip(names, err)) + f" | tau {judge['tau']:.3f} | accepts "
         f"new real frames {judge['real_accept']:.3f}, the empty scene {judge['empty_accept']:.0f}")
     return judge
 
 
+def validity_gap(judge, env, images):
+    """How much worse the best valid state explains each image than the best state of any kind (the valid descent starts
+    where the other ended) -> (gap (B,), its distance, renders): ~0 for a blurred valid scene, large for a broken one."""
+    d_any, _, states = render_compare(judge, env, images, valid=False)
+    d, renders, _ = render_compare(judge, env, images, start=env.nearest_valid(states))
+    return d - d_any, d, renders
+
+
 def judge_accepts(judge, env, images):
-    """The judge's verdict -> (accepted (B,) bool, renders): an image is physically valid when the render
-    of the valid state that best explains it (render_compare) is within tau of it, and nearer to it than
-    the empty scene is (an image whose objects faded away is explained best by no objects at all)."""
-    d, renders = render_compare(judge, env, images)
+    """The judge's verdict -> (accepted (B,) bool, renders): an image is physically valid when a valid state explains
+    it within tau as well as a state of any kind does (validity_gap), and nearer to it than the empty scene is (an
+    image whose objects faded away is explained best by no objects at all)."""
+    gap, d, renders = validity_gap(judge, env, images)
     empty = band_pass(env.render_empty()[None])
     d_empty = torch.cat([(band_pass(images[i:i + 256]) - empty).flatten(1).norm(dim=1)
                          for i in range(0, len(images), 256)]).numpy()
-    return (d <= judge["tau"]) & (d < d_empty), renders
+    return (gap <= judge["tau"]) & (d < d_empty), renders
 
 
 def accept_rate(judge, env, images):
@@ -660,8 +666,9 @@ def accept_rate(judge, env, images):
 
 def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (short segments of 10 steps: many states)
-    and calibrated on every 5th of 2000 frames of another exploration, segmented as the methods' data; cached."""
-    name = f"judge_{env.name}_{cfg.judge_frames}+calib_{cfg.regressor_epochs}.pt"
+    and on renders of valid states spread over the scene, calibrated on every 5th of 2000 frames of another
+    exploration, segmented as the methods' data; cached."""
+    name = f"judge_{env.name}_{cfg.judge_frames}+gap+calib_{cfg.regressor_epochs}.pt"
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, name)
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code
@@ -676,6 +683,11 @@ def validity_judge(env, cfg, log=print):
     def make():
         seeds, act = seeds_of(cfg), physics.PHYSICS[env.name].act
         data = envs.collect(env, cfg.judge_frames, np.random.default_rng(seeds.judge), act, reset_every=10, log=log)
+        # + renders of valid states over the explored box widened by half each side (else a puck at a wall is misread)
+        lo, hi, rng = data["state"].min(0), data["state"].max(0), np.random.default_rng((seeds.judge, 1))
+        states = env.nearest_valid(rng.uniform(1.5 * lo - 0.5 * hi, 1.5 * hi - 0.5 * lo, data["state"].shape))
+        data = dict(state=np.concatenate([data["state"], states]),
+                    image=np.concatenate([data["image"], np.stack([env.render(s) for s in states])]))
         calib = envs.collect(env, 2000, np.random.default_rng(seeds.judge_calib), act, log=None)  # as the methods'
         return train_state_regressor(data, {k: v[::5] for k, v in calib.items()}, env, cfg, log)
 

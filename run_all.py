@@ -285,7 +285,7 @@ def validity_lines(res, env_name):
     lines.append("")
     for seed, f in sorted(judges.items()):
         lines.append(f"- judge of seed {seed}: accepts {f['judge_real_accept']:.2f} of new real frames and "
-                     f"{f['judge_empty_accept']:.0f} of the empty scene (tau {f['judge_tau']:.2f}); regressor "
+                     f"{f['judge_empty_accept']:.0f} of the empty scene (tau {f['judge_tau']:.3f}); regressor "
                      "error " + ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()))
     return lines + [""]
 
@@ -342,10 +342,10 @@ def report(out):
         plot_curves(res, env_name, os.path.join(out, curve))
         lines += [f"![learning curves {env_name}]({curve})", ""]
     lines += ["## Goal validity of imagined goals (beyond the paper)", "",
-              "Share of the imagined goals (decoded goal images) that a valid simulator state explains: the "
-              "judge reads a state off the image, moves it to the nearest valid state, refines it by "
-              "render-and-compare and accepts the image if image and render agree within tau (calibrated on "
-              "real frames of each env and seed). The reconstruction column is each method's ceiling.", ""]
+              "Share of the imagined goals (decoded goal images) that a valid simulator state explains: the judge reads "
+              "a state off the image, refines it by render-and-compare among states of any kind, then among valid "
+              "states, and accepts the image if the valid one explains it within tau as well (tau from real frames of "
+              "each env and seed) and better than the empty scene does. The reconstruction column is its ceiling.", ""]
     lines += [line for env_name in env_names for line in validity_lines(res, env_name)]
     lines += ["## VAE check: are the prior goals goals?", "", "On 500 frames no VAE trained on: the aggregate "
               "posterior's spread per latent dim (1 if it matches N(0, I)), how often each moving part shows in real "

@@ -1445,8 +1445,12 @@ def test_render_and_compare_accepts_real_frames_and_rejects_empty_and_invalid_on
     judge = dict(model=NoisyReader(env, np.concatenate([valid, invalid]), READ_NOISE[name], rng),
                  error=dict(zip(env.scene["state_names"], READ_NOISE[name])))
     frames = lambda states: np.stack([env.render(s) for s in states])  # noqa: E731
-    judge["tau"] = float(np.quantile(pirig.render_compare(judge, env, frames(valid[:60]))[0], 0.95))
+    judge["tau"] = float(np.quantile(pirig.validity_gap(judge, env, frames(valid[:60]))[0], 0.95))
     assert pirig.accept_rate(judge, env, frames(valid[60:])) >= 0.9  # held-out real frames
+    x = vae.as_image_tensor(frames(valid[60:]))  # a VAE's blur does not decide: blurred real frames pass too
+    blurred = pirig.gaussian_blur(x.reshape(-1, 1, 84, 84), 1.5).reshape(x.shape)
+    judge["model"].table.update({np.asarray(b).tobytes(): s for b, s in zip(blurred, valid[60:])})
+    assert pirig.accept_rate(judge, env, blurred) >= 0.9
     assert pirig.accept_rate(judge, env, env.render_empty()[None]) == 0.0  # nothing moving in the image
     assert pirig.accept_rate(judge, env, frames(invalid)) <= 0.1
     x = vae.as_image_tensor(frames(valid[60:64]))  # a uniform tint changes nothing after the filter
