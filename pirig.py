@@ -856,6 +856,7 @@ def rejudge(run_dir, cache_dir, log=print):
     c = {k: v for k, v in final["config"].items() if k in Config.__dataclass_fields__}
     cfg = Config(**{**c, "td3": TD3Config(**c["td3"]), "cache_dir": cache_dir})
     method, env, seeds = final["method"], envs.make(final["env"]), seeds_of(cfg)
+    torch.set_num_threads(1)  # as every run: a judge trained on 2 threads differs from one trained on 1
     data = collect_dataset(env, cfg)
     model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], **vae_options(cfg))
     model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))

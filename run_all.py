@@ -395,10 +395,9 @@ def parse_args(argv):
     p.add_argument("--report-only", action="store_true", help="only aggregate the finished runs under --out")
     p.add_argument("--rejudge", action="store_true", help="re-judge the runs under --out from their saved VAEs (no RL)")
     args = p.parse_args(argv)
-    if args.workers < 1:
-        p.exit(2, "run_all.py: --workers must be >= 1\n")
-    if args.epochs is not None and args.epochs < 1:
-        p.exit(2, "run_all.py: --epochs must be >= 1\n")
+    for flag, value in (("--workers", args.workers), ("--epochs", args.epochs)):
+        if value is not None and value < 1:
+            p.exit(2, f"run_all.py: {flag} must be >= 1\n")
     args.methods = ["pirig", *ABLATIONS] if args.ablations else args.methods
     args.budget = args.budget or ("quick" if args.quick else "default")
     args.seeds = args.seeds if args.seeds is not None else ([0] if args.budget == "quick" else [0, 1, 2])
