@@ -454,9 +454,10 @@ class SkewFitGoals(GoalSpace):
 
     @torch.no_grad()
     def imagined(self, n, data):
-        """Skew-Fit proposes replay frames drawn proportional to p^(x)^alpha, seen through its VAE."""
-        pool = self.pool if self.pool is not None else data["image"]
-        return self.model.encode(pool[self.rng.choice(len(pool), n, p=self.weights)])
+        """Skew-Fit proposes replay frames drawn ~ p^(x)^alpha, through its VAE (none scored yet: exploration's)."""
+        if self.pool is None:
+            self.score_pool(data["image"][self.rng.choice(len(data["image"]), self.cfg.skew_pool, replace=False)])
+        return self.model.encode(self.pool[self.rng.choice(len(self.pool), n, p=self.weights)])
 
 
 class OracleGoals(GoalSpace):
@@ -850,7 +851,7 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
 
 def rejudge(run_dir, cache_dir, log=print):
     """A finished run's goal validity again under this code's judge (cached in cache_dir, with the data), from its saved
-    VAE, no RL: updates final.json and the pictures. Skew-Fit scores exploration frames (its replay pool isn't saved)."""
+    VAE, no RL: updates final.json and the pictures (Skew-Fit's replay pool is not saved: SkewFitGoals.imagined)."""
     with open(os.path.join(run_dir, "final.json")) as f:
         final = json.load(f)
     c = {k: v for k, v in final["config"].items() if k in Config.__dataclass_fields__}
@@ -862,8 +863,6 @@ def rejudge(run_dir, cache_dir, log=print):
     model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
     space = GOAL_SPACES[method](env, model.eval(), cfg, np.random.default_rng(seeds.run),
                                 torch.Generator().manual_seed(seeds.run))
-    if isinstance(space, SkewFitGoals):
-        space.score_pool(data["image"][space.rng.choice(len(data["image"]), cfg.skew_pool, replace=False)])
     final.update(goal_validity_rate(env, space, data, cfg, run_dir, f"{method}/{env.name}/seed{cfg.seed}", log))
     write_atomic(os.path.join(run_dir, "final.json"), json.dumps(final, indent=1))
     env.close()

@@ -322,7 +322,8 @@ class AffineState(nn.Module):
     def __init__(self, state_mean, state_std):
         super().__init__()
         self.linear = nn.Linear(len(state_mean), len(state_mean))
-        nn.init.eye_(self.linear.weight), nn.init.zeros_(self.linear.bias)
+        nn.init.eye_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
         self.register_buffer("state_mean", torch.as_tensor(np.asarray(state_mean), dtype=torch.float32))
         self.register_buffer("state_std", torch.as_tensor(np.asarray(state_std), dtype=torch.float32))
 
