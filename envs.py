@@ -141,6 +141,7 @@ _VISUAL = """
 # Saturated colours, one per moving part, against a plain light table.
 _RED, _BLUE, _GREEN, _YELLOW = "0.9 0.1 0.1 1", "0.1 0.25 0.95 1", "0.1 0.8 0.15 1", "0.95 0.8 0.05 1"
 _TABLE, _FLOOR, _WALL = "0.75 0.75 0.72 1", "0.45 0.45 0.48 1", "0.35 0.35 0.38 1"
+_COLOURS = dict(red=_RED, blue=_BLUE, green=_GREEN, yellow=_YELLOW)
 # The moving parts of each scene by colour: pirig.vae_check finds them in real and decoded frames
 PARTS = {"reacher": dict(link1="red", link2="blue", tip="green"), "pusher": dict(puck="red", hand="blue"),
          "pickplace": dict(cube="red", palm="blue", left_pad="green", right_pad="yellow")}
@@ -244,12 +245,17 @@ class GoalEnv:
         return self.render(self.goal_to_state(goal))
 
     def render_empty(self):
-        """The scene with its moving parts hidden (the geoms of every body but the world moved to
-        group 3, which the renderer does not draw): the image a decoder that draws no object gives."""
+        """The scene with every moving part hidden: the image a decoder that draws no object gives."""
+        return self.render_without(self.nominal_state(), PARTS[self.name])
+
+    def render_without(self, state, parts):
+        """Image of `state` with the named moving parts (keys of PARTS) hidden: the geoms of their colours moved to
+        group 3, which the renderer does not draw; the model is restored after."""
+        rgba = np.array([_COLOURS[PARTS[self.name][p]].split() for p in parts], np.float32)  # (P, 4)
         group = self.model.geom_group.copy()
-        self.model.geom_group[self.model.geom_bodyid > 0] = 3
+        self.model.geom_group[(np.abs(self.model.geom_rgba[:, None] - rgba).max(-1) < 1e-6).any(1)] = 3
         try:
-            return self.render(self.nominal_state())
+            return self.render(state)
         finally:
             self.model.geom_group[:] = group
 

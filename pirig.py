@@ -23,9 +23,7 @@ rate of the imagined goals (`render_compare`) and the VAE check (`vae_check`). C
 her_env_goals, w_*, stop_gradient and rig_labels switch PI-RIG's parts off one at a time (run_all.py).
 """
 import argparse
-import csv
 import dataclasses
-import io
 import json
 import os
 import time
@@ -122,12 +120,8 @@ def save_torch_atomic(obj, path):
 
 
 def write_csv_atomic(path, rows):
-    """rows (a list of dicts with the same keys) as CSV, atomically."""
-    out = io.StringIO()
-    w = csv.DictWriter(out, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-    write_atomic(path, out.getvalue())
+    """rows (a list of dicts with the same keys, numbers as values) as CSV, atomically."""
+    write_atomic(path, "".join(",".join(map(str, r)) + "\n" for r in [list(rows[0]), *(r.values() for r in rows)]))
 
 
 def cached(path, make, load, save):
@@ -568,6 +562,8 @@ def band_pass(images, fine=2.0, coarse=8.0):
     """Images (uint8 frames or decoded (B, 3, 84, 84)) -> (B, 3, 84, 84) band-passed per channel: a Gaussian low-pass of
     `fine` px minus one of about `coarse` px (a difference of Gaussians, zero gain for a constant). What is left is
     where the objects are, neither the blur a VAE adds nor a tint or gradient of the background."""
+    if len(images) > 256:  # in chunks: bounded memory
+        return torch.cat([band_pass(images[i:i + 256], fine, coarse) for i in range(0, len(images), 256)])
     x = vae.as_image_tensor(images)
     B, C, H, W = x.shape
     x = x.reshape(B * C, 1, H, W)
@@ -585,13 +581,11 @@ def render_compare(judge, env, images, sweeps=5, start=None, valid=True):
     frames per component, halved each sweep. Distance: L2 between image and render after band_pass. valid=False: over
     states of any kind, nothing projected (a puck inside the hand, a joint past its limit)."""
     project = env.nearest_valid if valid else (lambda s: np.asarray(s, np.float32))
-    target = torch.cat([band_pass(images[i:i + 256]) for i in range(0, len(images), 256)])
+    target = band_pass(images)
 
     def score(states, rows):
         r = np.stack([env.render(s) for s in states[rows]])
-        d = torch.cat([(target[rows[i:i + 256]] - band_pass(r[i:i + 256])).flatten(1).norm(dim=1)
-                       for i in range(0, len(r), 256)])
-        return d.numpy(), r
+        return (target[rows] - band_pass(r)).flatten(1).norm(dim=1).numpy(), r
 
     states = project(judge["model"].predict(images) if start is None else start)
     d, renders = score(states, np.arange(len(states)))
@@ -643,21 +637,23 @@ def train_state_regressor(data, calib, env, cfg, log=print):
 
 def validity_gap(judge, env, images):
     """How much worse the best valid state explains each image than the best state of any kind (the valid descent starts
-    where the other ended) -> (gap (B,), its distance, renders): ~0 for a blurred valid scene, large for a broken one."""
+    where the other ended) -> (gap (B,), its distance, renders, states): ~0 for a blurred valid scene, large for a
+    broken one."""
     d_any, _, states = render_compare(judge, env, images, valid=False)
-    d, renders, _ = render_compare(judge, env, images, start=env.nearest_valid(states))
-    return d - d_any, d, renders
+    d, renders, states = render_compare(judge, env, images, start=env.nearest_valid(states))
+    return d - d_any, d, renders, states
 
 
 def judge_accepts(judge, env, images):
     """The judge's verdict -> (accepted (B,) bool, renders): an image is physically valid when a valid state explains
-    it within tau as well as a state of any kind does (validity_gap), and nearer to it than the empty scene is (an
-    image whose objects faded away is explained best by no objects at all)."""
-    gap, d, renders = validity_gap(judge, env, images)
-    empty = band_pass(env.render_empty()[None])
-    d_empty = torch.cat([(band_pass(images[i:i + 256]) - empty).flatten(1).norm(dim=1)
-                         for i in range(0, len(images), 256)]).numpy()
-    return (gap <= judge["tau"]) & (d < d_empty), renders
+    it within tau as well as a state of any kind does (validity_gap), and no worse with every moving part drawn than
+    with any one hidden (env.render_without: an image that lacks the hand, or all parts, is explained better so)."""
+    gap, d, renders, states = validity_gap(judge, env, images)
+    target, complete = band_pass(images), np.ones(len(images), bool)
+    for part in envs.PARTS[env.name]:
+        without = band_pass(np.stack([env.render_without(s, [part]) for s in states]))
+        complete &= d <= (target - without).flatten(1).norm(dim=1).numpy() + 1e-3  # a tie: the part is out of sight
+    return (gap <= judge["tau"]) & complete, renders
 
 
 def accept_rate(judge, env, images):
@@ -669,7 +665,7 @@ def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (short segments of 10 steps: many states)
     and on renders of valid states spread over the scene, calibrated on every 5th of 2000 frames of another
     exploration, segmented as the methods' data; cached."""
-    name = f"judge_{env.name}_{cfg.judge_frames}+gap+calib_{cfg.regressor_epochs}.pt"
+    name = f"judge_{env.name}_{cfg.judge_frames}+gap+parts+calib_{cfg.regressor_epochs}.pt"
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, name)
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code

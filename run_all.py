@@ -232,11 +232,6 @@ def plot_curves(res, env_name, path):
     plt.close(fig)
 
 
-def overlaps(a, b):
-    """Do two (mean, half-width) intervals overlap (a missing half-width counts as 0)?"""
-    return abs(a[0] - b[0]) <= (a[1] or 0.0) + (b[1] or 0.0)
-
-
 def table1(res, env_name):
     """Table 1 of one env: a row per method, the "not moved" row, the methods that left the object unmoved."""
     lines = [f"### {ENV_LABEL[env_name]}", "",
@@ -254,8 +249,9 @@ def table1(res, env_name):
         lines.append(f"| {METHOD_LABEL[method]} | {len(finals)} | " + " | ".join(cols + [val] + paper) + " |")
         # the reference is the same for every method of a seed (same goals and resets)
         ref.update({f["seed"]: f["not_moved_distance"] for f in finals if "not_moved_distance" in f})
-        obj, moved = mean_ci([f["object_distance"] for f in finals]), [f.get("moved") for f in finals]
-        if ref and (len(finals) > 1 and overlaps(obj, mean_ci(list(ref.values()))) or set(moved) == {0.0}):
+        (obj, ci), moved = mean_ci([f["object_distance"] for f in finals]), [f.get("moved") for f in finals]
+        r, r_ci = mean_ci(list(ref.values())) if ref else (None, None)  # intervals overlap: not moved
+        if ref and (len(finals) > 1 and abs(obj - r) <= (ci or 0.0) + (r_ci or 0.0) or set(moved) == {0.0}):
             words.append(METHOD_LABEL[method])
     if ref:
         lines.append(f"| *not moved* (object left at its start) | {len(ref)} | | | "
@@ -345,7 +341,7 @@ def report(out):
               "Share of the imagined goals (decoded goal images) that a valid simulator state explains: the judge reads "
               "a state off the image, refines it by render-and-compare among states of any kind, then among valid "
               "states, and accepts the image if the valid one explains it within tau as well (tau from real frames of "
-              "each env and seed) and better than the empty scene does. The reconstruction column is its ceiling.", ""]
+              "each env and seed) and no worse than with any one moving part hidden. Reconstructions: its ceiling.", ""]
     lines += [line for env_name in env_names for line in validity_lines(res, env_name)]
     lines += ["## VAE check: are the prior goals goals?", "", "On 500 frames no VAE trained on: the aggregate "
               "posterior's spread per latent dim (1 if it matches N(0, I)), how often each moving part shows in real "

@@ -260,6 +260,10 @@ def test_render_empty_hides_every_moving_part_and_nothing_else(all_envs, name):
         assert _mask(empty, colour).sum() == 0 and _mask(frame, colour).sum() > 0
     assert np.mean(np.all(empty == frame, -1)) > 0.8  # the table, walls and floor are unchanged
     assert np.array_equal(env.render(env.nominal_state()), frame)  # the scene is restored
+    for part, colour in envs.PARTS[name].items():  # one part hidden: its colour is gone, the others stay
+        without = env.render_without(env.nominal_state(), [part])
+        assert _mask(without, colour).sum() == 0
+        assert all(_mask(without, c).sum() > 0 for c in PARTS[name] if c != colour)
 
 
 def test_pickplace_enclosure_keeps_a_thrown_cube_on_the_table_and_is_not_drawn():
@@ -1453,6 +1457,10 @@ def test_render_and_compare_accepts_real_frames_and_rejects_empty_and_invalid_on
     assert pirig.accept_rate(judge, env, blurred) >= 0.9
     assert pirig.accept_rate(judge, env, env.render_empty()[None]) == 0.0  # nothing moving in the image
     assert pirig.accept_rate(judge, env, frames(invalid)) <= 0.1
+    parts = list(envs.PARTS[name])  # an image lacking one moving part, read as the whole state
+    lacking = np.stack([env.render_without(s, [parts[i % len(parts)]]) for i, s in enumerate(valid[60:80])])
+    judge["model"].table.update({im.tobytes(): s for im, s in zip(lacking, valid[60:80])})
+    assert pirig.accept_rate(judge, env, lacking) <= 0.1
     x = vae.as_image_tensor(frames(valid[60:64]))  # a uniform tint changes nothing after the filter
     assert (pirig.band_pass(x) - pirig.band_pass(x + 0.1)).abs().max() < 1e-5
 
