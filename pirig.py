@@ -646,13 +646,15 @@ def validity_gap(judge, env, images):
 
 def judge_accepts(judge, env, images):
     """The judge's verdict -> (accepted (B,) bool, renders): an image is physically valid when a valid state explains
-    it within tau as well as a state of any kind does (validity_gap), and no worse with every moving part drawn than
-    with any one hidden (env.render_without: an image that lacks the hand, or all parts, is explained better so)."""
+    it within tau as well as a state of any kind does (validity_gap), better than the empty scene does (an image whose
+    objects faded away) and no worse than with any one moving part hidden (env.render_without: an image lacking the
+    hand is explained better without it; a tie: the part is out of sight)."""
     gap, d, renders, states = validity_gap(judge, env, images)
-    target, complete = band_pass(images), np.ones(len(images), bool)
+    target = band_pass(images)
+    dist = lambda r: (target - band_pass(r)).flatten(1).norm(dim=1).numpy()  # noqa: E731
+    complete = d < dist(env.render_empty()[None])
     for part in envs.PARTS[env.name]:
-        without = band_pass(np.stack([env.render_without(s, [part]) for s in states]))
-        complete &= d <= (target - without).flatten(1).norm(dim=1).numpy() + 1e-3  # a tie: the part is out of sight
+        complete &= d <= dist(np.stack([env.render_without(s, [part]) for s in states])) + 1e-3
     return (gap <= judge["tau"]) & complete, renders
 
 
@@ -665,7 +667,7 @@ def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (short segments of 10 steps: many states)
     and on renders of valid states spread over the scene, calibrated on every 5th of 2000 frames of another
     exploration, segmented as the methods' data; cached."""
-    name = f"judge_{env.name}_{cfg.judge_frames}+gap+parts+calib_{cfg.regressor_epochs}.pt"
+    name = f"judge_{env.name}_{cfg.judge_frames}+gap+empty+parts+calib_{cfg.regressor_epochs}.pt"
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, name)
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code

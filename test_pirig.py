@@ -1461,6 +1461,10 @@ def test_render_and_compare_accepts_real_frames_and_rejects_empty_and_invalid_on
     lacking = np.stack([env.render_without(s, [parts[i % len(parts)]]) for i, s in enumerate(valid[60:80])])
     judge["model"].table.update({im.tobytes(): s for im, s in zip(lacking, valid[60:80])})
     assert pirig.accept_rate(judge, env, lacking) <= 0.1
+    x = vae.as_image_tensor(frames(valid))  # a collapsed decoder's image: the mean of many frames, objects faded
+    faded = torch.stack([x[rng.choice(len(x), 30, replace=False)].mean(0) for _ in range(20)])
+    judge["model"].table.update({np.asarray(f).tobytes(): s for f, s in zip(faded, valid[60:80])})
+    assert pirig.accept_rate(judge, env, faded) <= 0.1
     x = vae.as_image_tensor(frames(valid[60:64]))  # a uniform tint changes nothing after the filter
     assert (pirig.band_pass(x) - pirig.band_pass(x + 0.1)).abs().max() < 1e-5
 
