@@ -338,10 +338,10 @@ def report(out):
         plot_curves(res, env_name, os.path.join(out, curve))
         lines += [f"![learning curves {env_name}]({curve})", ""]
     lines += ["## Goal validity of imagined goals (beyond the paper)", "",
-              "Share of the imagined goals (decoded goal images) that a valid simulator state explains: the judge reads "
-              "a state off the image, refines it by render-and-compare among states of any kind, then among valid "
-              "states, and accepts the image if the valid one explains it within tau as well (tau from real frames of "
-              "each env and seed) better than the empty scene and no worse than with any one moving part hidden. Reconstructions: its ceiling.", ""]
+              "Share of the decoded imagined goals that a valid simulator state explains: the judge reads a state off "
+              "the image, refines it by render-and-compare over states of any kind, then valid ones, and accepts the "
+              "image if the valid one explains it within tau as well (tau from real frames per env and seed), better "
+              "than the empty scene and no worse than with any one moving part hidden. Reconstructions: its ceiling.", ""]
     lines += [line for env_name in env_names for line in validity_lines(res, env_name)]
     lines += ["## VAE check: are the prior goals goals?", "", "On 500 frames no VAE trained on: the aggregate "
               "posterior's spread per latent dim (1 if it matches N(0, I)), how often each moving part shows in real "
