@@ -127,11 +127,11 @@ def _worker(job):
     d = run_dir(out, *run)
     os.makedirs(d, exist_ok=True)
     with open(os.path.join(d, "log.txt"), "w") as logf:
-        def log(s):
-            print(s, flush=True)
-            print(s, file=logf, flush=True)
-        t0 = time.time()
         method, overrides = variant(name)
+        def log(s):  # an ablation's lines carry its name, not "pirig"
+            for stream in (sys.stdout, logf):
+                print(s.replace(f"[{method}/", f"[{name}/", 1), file=stream, flush=True)
+        t0 = time.time()
         pirig.train(env_name, method, dataclasses.replace(cfg, **overrides), d, log=log)
     return run, time.time() - t0
 
