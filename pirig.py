@@ -23,9 +23,12 @@ rate of the imagined goals (`render_compare`) and the VAE check (`vae_check`). C
 her_env_goals, w_*, stop_gradient and rig_labels switch PI-RIG's parts off one at a time (run_all.py).
 """
 import argparse
+import contextlib
 import dataclasses
+import fcntl
 import json
 import os
+import resource
 import time
 
 import numpy as np
@@ -47,6 +50,7 @@ class Config:
     labelled_fraction: float = arg(0.1, "share of frames keeping their simulator state z_I* (Eq. 8)")
     vae_epochs: int = arg(12, "passes of PI-RIG's p3-VAE over the collected frames")
     beta_vae_epochs: int = arg(48, "passes of the beta- / CC-VAE (RIG, Skew-Fit, CC-RIG); the pusher's hand shows from ~24")
+    kl_warmup: tuple = arg((100, 200), "beta- / CC-VAE KL warm-up: steps at weight 0, then steps ramping it to 1")
     vae_batch: int = arg(64, "VAE minibatch")
     dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims")
     epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch; 0: the VAE and its pictures only")
@@ -70,6 +74,8 @@ class Config:
     eval_seed: int = arg(10_000, "seed of the evaluation goals and resets, separate from training")
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate (0: no judge)")
     judge_frames: int = arg(2000, "exploration frames of the validity judge's own (the same at every budget)")
+    judge_calib_frames: int = arg(2000, "frames of the judge's calibration exploration (every 5th is used)")
+    judge_sweeps: int = arg(5, "coordinate-descent sweeps of the judge's render-and-compare")
     regressor_epochs: int = arg(8, "passes of the validity judge's state regressor over its frames")
     seed: int = arg(0, "seed of the run; every other seed derives from it (seeds_of)")
     cache_dir: str = arg("", "folder caching the per-(env, seed) data and judge ('' = no cache)")
@@ -125,14 +131,46 @@ def write_csv_atomic(path, rows):
 
 
 def cached(path, make, load, save):
-    """Load path if it exists, else make() and save it (atomically); cache off when path is None."""
-    if path and os.path.exists(path):
-        return load(path)
-    obj = make()
-    if path:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
+    """Load path if it exists, else make() and save it (atomically); cache off when path is None. The runs of one
+    (env, seed) share a cache: the first to need an object takes its lock file and makes it, the others wait, then load
+    it (nothing is made twice, whatever the order in which the runs reach it)."""
+    if not path:
+        return make()
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(f"{path}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if os.path.exists(path):
+            return load(path)
+        obj = make()
         save(obj, path)
-    return obj
+        return obj
+
+
+class StageClock:
+    """Wall and process-CPU seconds per stage of a run: `with clock("td3_updates"): ...` adds the block's time to that
+    stage. summary() -> final.json's "stages" (with "other": the wall time in no stage) and the process's peak memory."""
+
+    def __init__(self):
+        self.seconds, self.start = {}, time.perf_counter()
+
+    @contextlib.contextmanager
+    def __call__(self, stage):
+        wall, cpu = time.perf_counter(), time.process_time()
+        try:
+            yield
+        finally:
+            w, c = self.seconds.get(stage, (0.0, 0.0))
+            self.seconds[stage] = (w + time.perf_counter() - wall, c + time.process_time() - cpu)
+
+    def summary(self):
+        stages = {k: dict(wall_s=round(w, 2), cpu_s=round(c, 2)) for k, (w, c) in self.seconds.items()}
+        other = time.perf_counter() - self.start - sum(w for w, _ in self.seconds.values())
+        return dict(stages={**stages, "other": dict(wall_s=round(other, 2))}, peak_rss_mb=peak_rss_mb())
+
+
+def peak_rss_mb():
+    """The peak resident memory of this process so far, MB (Linux reports ru_maxrss in kB)."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 # --- Stages 1-2: data and the method's VAE ----------------------------------------------------
@@ -160,13 +198,13 @@ def fit_vae(method, env, data, cfg, log=print):
     epochs = cfg.vae_epochs if method == "pirig" else cfg.beta_vae_epochs
     # Skew-Fit's VAE starts as RIG's (the same beta-VAE, seed and frames): one fit serves both
     decides = [env.name, "rig" if method == "skewfit" else method, cfg.n_collect, cfg.labelled_fraction, epochs,
-               cfg.vae_batch, *vae_options(cfg).values()]
+               cfg.vae_batch, *vae_options(cfg).values(), *([] if method == "pirig" else cfg.kl_warmup)]
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, "vae_" + "_".join(map(str, decides)).replace(" ", "") + ".pt")
 
     def make():
         vae_data = vae.prepare_data(data, cfg.labelled_fraction, seed=cfg.seed)
         return dict(model=model.state_dict(), history=vae.train_vae(model, vae_data, epochs, cfg.vae_batch,
-                                                                    seed=cfg.seed, log=log))
+                                                                    seed=cfg.seed, log=log, warm_up=cfg.kl_warmup))
 
     fit = cached(path, make, lambda p: torch.load(p, weights_only=True), save_torch_atomic)
     model.load_state_dict(fit["model"])
@@ -279,19 +317,19 @@ class GoalSpace:
 
     @torch.no_grad()
     def encode(self, images, x0=None):
-        """Frames (84, 84, 3) or (B, 84, 84, 3) uint8 -> mu of q(z|x) as float32 numpy."""
+        """Frames (84, 84, 3) or (B, 84, 84, 3) uint8 -> mu of q(z|x) as float32 numpy (x0: CC-RIG's context)."""
         images = np.asarray(images)
         x = images[None] if images.ndim == 3 else images  # (84, 84, 3) -> (1, 84, 84, 3)
-        z = self.model.encode(x, *self.context(x, x0)).numpy().astype(np.float32)
+        z = self.model.encode(x).numpy().astype(np.float32)
         return z[0] if images.ndim == 3 else z
-
-    def context(self, x, x0):
-        """Extra inputs of the encoder besides the frames x (CC-RIG: the context frame)."""
-        return ()
 
     def observe(self, obs, x0):
         """What the agent sees of obs; x0 is the episode's first frame (CC-RIG's context)."""
         return self.encode(obs["image"], x0)
+
+    def observe_batch(self, obs, x0):
+        """observe of a list of obs at once, one encode; x0 (B, 84, 84, 3): each one's first frame."""
+        return self.encode(np.stack([o["image"] for o in obs]), x0)  # (B, 84, 84, 3) -> (B, O)
 
     def achieved(self, obs, observation):
         """The achieved goal of obs (latent methods: the observation itself)."""
@@ -316,9 +354,9 @@ class GoalSpace:
     def end_epoch(self, epoch, buffer):
         """Called after the epoch's episodes and updates, before its evaluation."""
 
-    def eval_goal(self, obs, x_goal, x0):
-        """The evaluation goal (goal image x_goal) in the agent's goal space."""
-        return self.encode(x_goal, x0)
+    def eval_goals(self, obs, x_goals, x0):
+        """The evaluation goals (goal images x_goals (B, 84, 84, 3)) in the agent's goal space, episodes from obs."""
+        return self.encode(x_goals, x0)
 
     @torch.no_grad()
     def imagined(self, n, data):
@@ -378,9 +416,20 @@ class CCRIGGoals(GoalSpace):
     def __init__(self, *args):
         super().__init__(*args)
         self.contexts = []  # c(x_0) of the episodes so far: the context of HER's "env" goals
+        self._x0 = self._c = None  # the last context frame(s) encoded, and c(x_0) of it
 
-    def context(self, x, x0):
-        return (np.repeat(np.asarray(x0).reshape(1, *x.shape[1:]), len(x), 0),)  # one x_0 per frame
+    @torch.no_grad()
+    def encode(self, images, x0=None):
+        """[mu_z(x | x_0), c(x_0)] of frames (84, 84, 3) or (B, 84, 84, 3) and their context x0, one frame or one per
+        frame; c(x_0) is computed once per context array (an episode's first frame does not change in it)."""
+        images = np.asarray(images)
+        x = images[None] if images.ndim == 3 else images  # (84, 84, 3) -> (1, 84, 84, 3)
+        x0s = x0[None] if x0.ndim == 3 else x0  # one context for every frame, or one each
+        if x0 is not self._x0:
+            self._x0, self._c = x0, self.model.context_dist(x0s)[0]  # (1 or B, context_dim)
+        mu_z = self.model.encode_z(x, x0s)  # (B, z_dim)
+        z = torch.cat([mu_z, self._c.expand(len(x), -1)], 1).numpy()
+        return z[0] if images.ndim == 3 else z
 
     @torch.no_grad()
     def episode_goal(self, k, obs):
@@ -418,8 +467,9 @@ class SkewFitGoals(GoalSpace):
 
     def score_pool(self, pool):
         self.pool = pool  # (P, 84, 84, 3) uint8
-        log_p = np.concatenate([vae.skew_log_p(self.model, self.pool[i:i + 256], K=self.cfg.skew_K).numpy()
-                                for i in range(0, len(self.pool), 256)])
+        # in chunks of 32 frames (x K samples): ~1.4x the frames/s of 256 on one core (run_all.py --bench)
+        log_p = np.concatenate([vae.skew_log_p(self.model, self.pool[i:i + 32], K=self.cfg.skew_K).numpy()
+                                for i in range(0, len(self.pool), 32)])
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
 
     def end_epoch(self, epoch, buffer):
@@ -479,8 +529,11 @@ class OracleGoals(GoalSpace):
     def env_goals(self, n, rng):
         return self.pool[rng.integers(len(self.pool), size=n)]
 
-    def eval_goal(self, obs, x_goal, x0):
-        return obs["desired_goal"]
+    def observe_batch(self, obs, x0):
+        return np.stack([o["state"] for o in obs])
+
+    def eval_goals(self, obs, x_goals, x0):
+        return np.stack([o["desired_goal"] for o in obs])
 
 
 GOAL_SPACES = dict(pirig=PIRIGGoals, rig=GoalSpace, skewfit=SkewFitGoals, ccrig=CCRIGGoals, oracle=OracleGoals)
@@ -499,32 +552,28 @@ def image_distance(x, x_goal):
     return float(np.linalg.norm((x.astype(np.float32) - x_goal.astype(np.float32)).ravel() / 255.0))
 
 
-def eval_episode(env, space, agent, goal, x_goal, seed):
-    """One deterministic episode toward `goal` (goal image x_goal) -> (last obs, its info, the
-    agent's last observation, its goal, the first obs)."""
-    obs, info = first = env.reset(seed=seed, goal=goal)
-    x0 = obs["image"]  # the episode's first frame: CC-RIG's context (ignored by the others)
-    z_g, o = space.eval_goal(obs, x_goal, x0), space.observe(obs, x0)
-    for _ in range(env.max_episode_steps):
-        obs, _, terminated, truncated, info = env.step(agent.act(o, z_g))
-        o = space.observe(obs, x0)  # obs = next_obs
-        if terminated or truncated:
+def evaluate(eval_envs, space, agent, eval_goals, seeds):
+    """Stage 4: the paper's metrics at the last step of one deterministic episode per fixed goal (means), the share of
+    episodes whose object moved over 1 cm, and the "not moved" reference: the object distance had it stayed at its
+    (seeded) reset. The episodes run in lockstep, one env each (E of them), behind one batched encode and one actor
+    call per step."""
+    goals, x_goals = eval_goals
+    first = [env.reset(seed=seeds.eval_reset + i, goal=g)[0] for i, (env, g) in enumerate(zip(eval_envs, goals))]
+    x0 = np.stack([f["image"] for f in first]) if space.latent else None  # (E, 84, 84, 3): CC-RIG's contexts
+    z_g, o, obs = space.eval_goals(first, x_goals, x0), space.observe_batch(first, x0), first
+    for _ in range(eval_envs[0].max_episode_steps):
+        steps = [env.step(a) for env, a in zip(eval_envs, agent.act(o, z_g))]  # (E, A) actions
+        obs, infos = [s[0] for s in steps], [s[4] for s in steps]
+        o = space.observe_batch(obs, x0)  # obs = next_obs
+        if all(s[2] or s[3] for s in steps):  # truncation is a time limit: every episode has the same length
             break
-    return obs, info, o, z_g, first[0]
-
-
-def evaluate(env, space, agent, eval_goals, seeds):
-    """Stage 4: the paper's metrics at the last step of one episode per fixed goal (means), the share of episodes whose
-    object moved over 1 cm, and the "not moved" reference: the object distance had it stayed at its (seeded) reset."""
-    rows, obj = [], env.object_index
-    for i, (goal, x_g) in enumerate(zip(*eval_goals)):
-        obs, info, z_T, z_g, first = eval_episode(env, space, agent, goal, x_g, seeds.eval_reset + i)
-        start = first["achieved_goal"][obj]
-        rows.append(dict(object_distance=info["object_distance"], hand_distance=info["hand_distance"],
-                         vae_distance=float(np.linalg.norm(z_T - z_g)) if space.latent else float("nan"),
-                         image_distance=image_distance(obs["image"], x_g), success=float(info["success"]),
-                         moved=float(np.linalg.norm(obs["achieved_goal"][obj] - start) > 0.01),  # > 1 cm
-                         not_moved_distance=float(np.linalg.norm(start - goal[obj]))))  # object left at its start
+    obj = eval_envs[0].object_index
+    rows = [dict(object_distance=info["object_distance"], hand_distance=info["hand_distance"],
+                 vae_distance=float(np.linalg.norm(z_T - g_)) if space.latent else float("nan"),
+                 image_distance=image_distance(ob["image"], x_g), success=float(info["success"]),
+                 moved=float(np.linalg.norm(ob["achieved_goal"][obj] - f["achieved_goal"][obj]) > 0.01),  # > 1 cm
+                 not_moved_distance=float(np.linalg.norm(f["achieved_goal"][obj] - goal[obj])))  # left at its start
+            for ob, info, z_T, g_, x_g, f, goal in zip(obs, infos, o, z_g, x_goals, first, goals)]
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
@@ -574,11 +623,11 @@ def band_pass(images, fine=2.0, coarse=8.0):
 
 
 @torch.no_grad()
-def render_compare(judge, env, images, sweeps=5, start=None, valid=True):
+def render_compare(judge, env, images, start=None, valid=True):
     """Render-and-compare: the valid simulator state that best explains each image, and how well -> (distances (B,),
     renders (B, 84, 84, 3) uint8, states). Start from `start` or the judge's reading, moved to the nearest valid state
     (env.nearest_valid); refine it by coordinate descent on the distance, steps from 2x the regressor's error on new
-    frames per component, halved each sweep. Distance: L2 between image and render after band_pass. valid=False: over
+    frames per component, halved each of judge["sweeps"]. Distance: L2 between image and render after band_pass. valid=False: over
     states of any kind, nothing projected (a puck inside the hand, a joint past its limit)."""
     project = env.nearest_valid if valid else (lambda s: np.asarray(s, np.float32))
     target = band_pass(images)
@@ -590,7 +639,7 @@ def render_compare(judge, env, images, sweeps=5, start=None, valid=True):
     states = project(judge["model"].predict(images) if start is None else start)
     d, renders = score(states, np.arange(len(states)))
     step = 2.0 * np.array(list(judge["error"].values()), np.float32)
-    for k in range(sweeps):
+    for k in range(judge.get("sweeps", 5)):
         for j, sign in [(j, sg) for j in range(env.state_dim) for sg in (1, -1)]:
             cand = project(states + sign * step[j] * 2.0 ** (1 - k) * np.eye(env.state_dim, dtype=np.float32)[j])
             rows = np.flatnonzero(np.abs(cand - states).max(1) > 1e-7)  # the projection may undo a step
@@ -625,7 +674,8 @@ def train_state_regressor(data, calib, env, cfg, log=print):
     half = len(calib["image"]) // 2  # tau from the first half of the segments, the check on the rest
     err = np.abs(model.eval().predict(calib["image"][:half]) - calib["state"][:half]).mean(0)
     names = envs.SCENE[env.name]["state_names"]
-    judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)})
+    judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)}, sweeps=cfg.judge_sweeps,
+                 frames=cfg.judge_frames)
     judge["tau"] = float(np.quantile(validity_gap(judge, env, calib["image"][:half])[0], 0.95))
     judge.update(real_accept=accept_rate(judge, env, calib["image"][half:]),
                  empty_accept=accept_rate(judge, env, env.render_empty()[None]))
@@ -665,9 +715,10 @@ def accept_rate(judge, env, images):
 
 def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (short segments of 10 steps: many states)
-    and on renders of valid states spread over the scene, calibrated on every 5th of 2000 frames of another
+    and on renders of valid states spread over the scene, calibrated on every 5th of cfg.judge_calib_frames of another
     exploration, segmented as the methods' data; cached."""
-    name = f"judge_{env.name}_{cfg.judge_frames}+gap+empty+parts+calib_{cfg.regressor_epochs}.pt"
+    name = (f"judge_{env.name}_{cfg.judge_frames}+gap+empty+parts+calib{cfg.judge_calib_frames}_{cfg.regressor_epochs}"
+            f"_sweeps{cfg.judge_sweeps}.pt")
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, name)
 
     def save(judge, p):  # a plain state dict and numbers: loading it runs no code
@@ -687,19 +738,29 @@ def validity_judge(env, cfg, log=print):
         states = env.nearest_valid(rng.uniform(1.5 * lo - 0.5 * hi, 1.5 * hi - 0.5 * lo, data["state"].shape))
         data = dict(state=np.concatenate([data["state"], states]),
                     image=np.concatenate([data["image"], np.stack([env.render(s) for s in states])]))
-        calib = envs.collect(env, 2000, np.random.default_rng(seeds.judge_calib), act, log=None)  # as the methods'
+        calib = envs.collect(env, cfg.judge_calib_frames, np.random.default_rng(seeds.judge_calib), act, log=None)
         return train_state_regressor(data, {k: v[::5] for k, v in calib.items()}, env, cfg, log)
 
     return cached(path, make, load, save)
 
 
-def prepare_shared(env_name, cfg, log=print):
-    """Fill cfg.cache_dir with what every method of one (env, seed) shares: data and judge."""
-    env = envs.make(env_name)
-    log(f"[{env_name}/seed{cfg.seed}] collecting {cfg.n_collect} frames, training the validity judge")
-    collect_dataset(env, cfg)
-    validity_judge(env, cfg, log)
+def prepare_shared(env_name, cfg, beta_vae=False, log=print):
+    """Fill cfg.cache_dir with what the methods of one (env, seed) share: the data, RIG's beta-VAE if beta_vae (RIG and
+    Skew-Fit start from it) and the judge -> the stage clock's summary."""
+    env, clock = envs.make(env_name), StageClock()
+    log(f"[{env_name}/seed{cfg.seed}] collecting {cfg.n_collect} frames, " + "fitting RIG's beta-VAE, " * beta_vae +
+        "training the validity judge")
+    with clock("data"):
+        data = collect_dataset(env, cfg)
+    if beta_vae:
+        with torch.random.fork_rng(devices=[]), clock("vae_fit"):
+            seed_everything(seeds_of(cfg).run)  # as train() seeds it before its fit
+            fit_vae("rig", env, data, cfg, log=lambda s: log(f"[rig/{env_name}/seed{cfg.seed}] {s}"))
+    if cfg.validity_goals:
+        with clock("judge"):
+            validity_judge(env, cfg, log)
     env.close()
+    return clock.summary()
 
 
 def save_pairs(left, right, accepted, path, n=24, cols=4):
@@ -722,11 +783,12 @@ def save_pairs(left, right, accepted, path, n=24, cols=4):
 def train(env_name, method, cfg=None, out_dir=None, log=print):
     """Fig. 1 for one (env, method, seed): data -> VAE -> RL with the method's goals -> evaluation. Writes to out_dir
     (if given): progress.csv (one row per epoch), final.json, vae.pt, agent.pt, imagined_goals.png, reconstructions.png.
-    Returns the final metrics dict (cfg.epochs = 0: the VAE, its pictures and its validity rate only)."""
+    Returns the final metrics dict (cfg.epochs = 0: the VAE, its pictures and its validity rate only); its "stages"
+    hold the wall and CPU seconds of each stage (StageClock)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     cfg = cfg or Config()
-    tag = f"{method}/{env_name}/seed{cfg.seed}"
+    tag, clock = f"{method}/{env_name}/seed{cfg.seed}", StageClock()
     torch.set_num_threads(1)
     seeds = seeds_of(cfg)
     seed_everything(seeds.run)
@@ -740,8 +802,9 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     data, model, vae_history = None, None, []
     if method != "oracle":
         log(f"[{tag}] collecting {cfg.n_collect} frames")
-        data = collect_dataset(env, cfg)
-        with torch.random.fork_rng(devices=[]):  # the VAE's draws leave the agent's initial weights alone
+        with clock("data"):
+            data = collect_dataset(env, cfg)
+        with torch.random.fork_rng(devices=[]), clock("vae_fit"):  # the VAE's draws leave the agent's weights alone
             model, vae_history = fit_vae(method, env, data, cfg, log=lambda s: log(f"[{tag}] {s}"))
 
     # Stage 3: RL in the method's goal space
@@ -751,7 +814,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
                        min(cfg.td3.capacity, cfg.epochs * cfg.steps_per_epoch + H), space.reward,
                        env_goal_sampler=space.env_goals, fractions=cfg.td3.fractions,
                        image_shape=(84, 84, 3) if space.images else None)
-    eval_goals = evaluation_goals(env, cfg)
+    eval_goals, eval_envs = evaluation_goals(env, cfg), [envs.make(env_name) for _ in range(cfg.eval_goals)]
     history, t_env, owed, t_rl = [], 0, 0.0, time.time()
     for epoch in range(1, cfg.epochs + 1):
         t_epoch, steps0 = time.time(), t_env
@@ -759,21 +822,26 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         seeds_ep = rng.integers(2 ** 31, size=n_episodes)
         # A share explore_starts of training episodes starts from an exploration start; evaluations never do
         explore = rng.random(n_episodes) < cfg.explore_starts
-        space.begin_epoch(seeds_ep, explore)
+        with clock("goal_sampling"):
+            space.begin_epoch(seeds_ep, explore)
         for k, seed in enumerate(seeds_ep):
-            obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]), render=space.latent)
-            o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
-            buffer.add_episode(o, ag, acts, goal, images=imgs)
+            with clock("env_steps"):
+                obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]), render=space.latent)
+                o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
+                buffer.add_episode(o, ag, acts, goal, images=imgs)
             t_env += len(acts)
             # Eq. (2): the gradient steps owed for this episode's env steps, on HER-relabelled batches
             if t_env >= min(cfg.td3.start_steps, cfg.td3.batch_size):
                 owed += cfg.td3.updates_per_step * len(acts)
-                while owed >= 1:
-                    agent.update(buffer.sample(cfg.td3.batch_size, rng))
-                    owed -= 1
-        space.end_epoch(epoch, buffer)
+                with clock("td3_updates"):
+                    while owed >= 1:
+                        agent.update(buffer.sample(cfg.td3.batch_size, rng))
+                        owed -= 1
+        with clock("skewfit_retrain" if method == "skewfit" else "end_epoch"):
+            space.end_epoch(epoch, buffer)
         # Stage 4: evaluation on the fixed goals
-        metrics, now = evaluate(env, space, agent, eval_goals, seeds), time.time()
+        with clock("evaluation"):
+            metrics, now = evaluate(eval_envs, space, agent, eval_goals, seeds), time.time()
         history.append(dict(epoch=epoch, env_steps=t_env, **metrics,
                             steps_per_s=round((t_env - steps0) / (now - t_epoch), 1), wall_s=round(now - t_start, 1)))
         log(epoch_line(tag, history[-1], (now - t_rl) / epoch * (cfg.epochs - epoch), cfg.epochs))
@@ -782,18 +850,22 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
 
     validity = dict(goal_validity_rate=None, regressor_error=None)
     if space.latent and cfg.validity_goals:
-        validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
-    check = vae_check(space, env, cfg, log=lambda s: log(f"[{tag}] {s}")) if space.latent else None
+        with clock("judge"):
+            validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
+    with clock("vae_check"):
+        check = vae_check(space, env, cfg, log=lambda s: log(f"[{tag}] {s}")) if space.latent else None
     final = dict(env=env_name, method=method, seed=cfg.seed, **(history[-1] if history else {}), **validity,
                  vae_check=check, vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
                  eval_goals=eval_goals[0].tolist(), config=dataclasses.asdict(cfg))
-    final["wall_s"] = round(time.time() - t_start, 1)  # (history's last row has one too)
     if out_dir:
         if model is not None:
             save_torch_atomic(model.state_dict(), os.path.join(out_dir, "vae.pt"))
         save_torch_atomic(agent.state_dict(), os.path.join(out_dir, "agent.pt"))
+    final.update(clock.summary(), wall_s=round(time.time() - t_start, 1))  # (history's last row has one too)
+    if out_dir:
         write_atomic(os.path.join(out_dir, "final.json"), json.dumps(final, indent=1))  # last: marks the run done
-    env.close()
+    for e in (env, *eval_envs):
+        e.close()
     return final
 
 
@@ -829,7 +901,8 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
     judge accepts, beside the judge's acceptance of real frames, of the empty scene and of the method's
     own reconstructions of real frames (the ceiling of this method under this judge)."""
     judge = validity_judge(env, cfg, log=lambda s: log(f"[{tag}] {s}"))
-    real = data["image"][np.random.default_rng(seeds_of(cfg).judge).choice(len(data["image"]), 200)]
+    n_real = min(200, cfg.validity_goals)
+    real = data["image"][np.random.default_rng(seeds_of(cfg).judge).choice(len(data["image"]), n_real)]
     with torch.no_grad():
         images = space.model.decode(space.imagined(cfg.validity_goals, data))  # (n, 3, 84, 84)
         recon = space.model.decode(space.model.encode(real))

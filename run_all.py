@@ -50,11 +50,12 @@ ENV_LABEL = {"pusher": "Pusher", "reacher": "Reacher", "pickplace": "Pick-and-Pl
 
 # Budgets: overrides of pirig.Config (and of its TD3Config under "td3")
 BUDGETS = {
-    # every stage once, in minutes: the VAEs are ~half the CPU time, Skew-Fit's retrain (scoring
-    # + re-encoding) most of the rest of its run, so 2 VAE epochs and one retrain (after epoch 2)
-    "quick": dict(n_collect=1000, vae_epochs=2, beta_vae_epochs=2, epochs=3, steps_per_epoch=250, eval_goals=5,
-                  validity_goals=200, skew_retrain_every=2, skew_retrain_steps=20,
-                  skew_pool=200, n_candidates=50, td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
+    # a smoke test: every stage once, in minutes, with a smaller validity judge (500 frames, 3 sweeps, 50 goals
+    # judged), a 30-step KL warm-up and one Skew-Fit retrain (after epoch 2)
+    "quick": dict(n_collect=1000, vae_epochs=2, beta_vae_epochs=2, kl_warmup=(10, 20), epochs=3, steps_per_epoch=250,
+                  eval_goals=5, validity_goals=50, judge_frames=500, judge_calib_frames=1000, judge_sweeps=3,
+                  regressor_epochs=4, skew_retrain_every=2, skew_retrain_steps=20, skew_pool=200, n_candidates=50,
+                  td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
     # every comparison at a few hours' scale (3 envs x 5 methods x 3 seeds on 2 workers); the beta-VAE
     # keeps its 48 epochs: at 24 on these 5k pusher frames no reconstruction shows the hand
     "medium": dict(n_collect=5000, vae_epochs=6, epochs=10),
@@ -115,15 +116,21 @@ def shard(runs, i, n):
 
 
 # --- Running (plumbing): one process per run, one torch thread each ---------------------------
+# The order in which runs start, longest first (their wall times at the default budget), so that no long run starts last
+RUN_ORDER = ("skewfit", "ccrig", "pirig", *ABLATIONS, "rig", "oracle")
+
+
 def _worker(job):
-    """Run one job in a worker process; its log goes to the console and to the run's log.txt."""
-    kind, run, budget, out, epochs = job
+    """Run one job in a worker process; its log goes to the console and to the run's log.txt. A "prepare" job makes
+    what every run of one (env, seed) shares (data, the judge and, if a method needs it, RIG's beta-VAE)."""
+    kind, run, budget, out, epochs, beta = job
     torch.set_num_threads(1)
     env_name, name, seed = run
-    cfg = budget_config(budget, seed, out, env_name, epochs)
+    cfg, t0 = budget_config(budget, seed, out, env_name, epochs), time.time()
     if kind == "prepare":
-        pirig.prepare_shared(env_name, cfg, log=lambda s: print(s, flush=True))
-        return run, 0.0
+        stages = pirig.prepare_shared(env_name, cfg, beta_vae=beta, log=lambda s: print(s, flush=True))
+        pirig.write_atomic(os.path.join(cfg.cache_dir, "prepare.json"), json.dumps(stages, indent=1))
+        return kind, run, time.time() - t0
     d = run_dir(out, *run)
     os.makedirs(d, exist_ok=True)
     with open(os.path.join(d, "log.txt"), "w") as logf:
@@ -131,35 +138,48 @@ def _worker(job):
         def log(s):  # an ablation's lines carry its name, not "pirig"
             for stream in (sys.stdout, logf):
                 print(s.replace(f"[{method}/", f"[{name}/", 1), file=stream, flush=True)
-        t0 = time.time()
         pirig.train(env_name, method, dataclasses.replace(cfg, **overrides), d, log=log)
-    return run, time.time() - t0
+    return kind, run, time.time() - t0
+
+
+def cores():
+    """The CPU cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def jobs_of(runs, budget, out, epochs=None):
+    """The prepare job of each (env, seed) first, then every unfinished run, longest first. A run that reaches a shared
+    object still being made waits for it (pirig.cached's lock), so no barrier stands between the two."""
+    todo = [r for r in runs if not os.path.exists(os.path.join(run_dir(out, *r), "final.json"))]
+    beta = {(e, s) for e, m, s in todo if variant(m)[0] in ("rig", "skewfit")}
+    shared = sorted({(e, "_shared", s) for e, m, s in todo if m != "oracle"}, key=lambda r: (r[2], r[0]))
+    ordered = sorted(todo, key=lambda r: (RUN_ORDER.index(r[1]), r[2], r[0]))
+    return todo, [("prepare", r, budget, out, epochs, (r[0], r[2]) in beta) for r in shared] + \
+        [("train", r, budget, out, epochs, False) for r in ordered]
 
 
 def execute(runs, budget, out, workers, epochs=None):
-    """Prepare the shared data of each (env, seed), then every unfinished run, on `workers` processes."""
-    todo = [r for r in runs if not os.path.exists(os.path.join(run_dir(out, *r), "final.json"))]
+    """Every unfinished run, and what the runs of each (env, seed) share, on `workers` processes (one core each)."""
+    todo, jobs = jobs_of(runs, budget, out, epochs)
     if len(todo) < len(runs):
         print(f"skipping {len(runs) - len(todo)} finished run(s)")
-    shared = sorted({(e, "_shared", s) for e, m, s in todo if m != "oracle"})
-    t0 = time.time()
-    for stage, stage_runs in (("prepare", shared), ("train", todo)):
-        stage_jobs = [(stage, r, budget, out, epochs) for r in stage_runs]
-        pool = None
-        if workers == 1 or len(stage_jobs) <= 1:  # in this process: simplest to debug
-            results = map(_worker, stage_jobs)
-        else:
-            pool = mp.get_context("spawn").Pool(min(workers, len(stage_jobs)), maxtasksperchild=1)
-            results = pool.imap_unordered(_worker, stage_jobs)
-        try:
-            for k, (run, sec) in enumerate(results, 1):
-                if stage == "train":
-                    print(f"== finished {'/'.join(map(str, run))} in {sec:.0f} s ({k}/{len(todo)}, "
-                          f"{time.time() - t0:.0f} s elapsed)", flush=True)
-        finally:  # Ctrl-C: stop the workers; finished runs are on disk, unfinished ones rerun next time
-            if pool is not None:
-                pool.terminate()
-                pool.join()
+    t0, pool, done = time.time(), None, 0
+    if workers == 1 or len(jobs) <= 1:  # in this process: simplest to debug
+        results = map(_worker, jobs)
+    else:  # each run in a fresh process forked from a server that imported the code once (no import per run)
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["pirig"])
+        pool = ctx.Pool(min(workers, len(jobs)), maxtasksperchild=1)
+        results = pool.imap_unordered(_worker, jobs)
+    try:
+        for kind, run, sec in results:
+            done += kind == "train"
+            print(f"== finished {kind} {'/'.join(map(str, run))} in {sec:.0f} s ({done}/{len(todo)} runs, "
+                  f"{time.time() - t0:.0f} s elapsed)", flush=True)
+    finally:  # Ctrl-C: stop the workers; finished runs are on disk, unfinished ones rerun next time
+        if pool is not None:
+            pool.terminate()
+            pool.join()
 
 
 # --- The report: Table 1, learning curves, goal validity --------------------------------------
@@ -321,6 +341,57 @@ def ablation_lines(res, env_name):
     return lines + [""]
 
 
+STAGES = ("data", "vae_fit", "goal_sampling", "env_steps", "td3_updates", "skewfit_retrain", "evaluation", "judge",
+          "vae_check", "other")
+
+
+def budget_of(config):
+    """The name of the budget (BUDGETS) whose settings a run's recorded config has, else "custom"."""
+    skip = {"seed", "cache_dir", "epochs", *(k for a in ABLATIONS.values() for k in a)}
+    for name in BUDGETS:
+        ref = json.loads(json.dumps(dataclasses.asdict(budget_config(name, 0, "", ""))))
+        if all(config.get(k) == v for k, v in ref.items() if k not in skip):
+            return name
+    return "custom"
+
+
+def time_lines(res, out):
+    """The stage clock of every run (final.json "stages", seconds of wall time, mean over seeds), each budget's wall
+    time per method, and the job's total wall and CPU time with the shared preparation of each (env, seed)."""
+    lines = ["", "## Where the time goes", "", "Wall seconds per run and stage (mean over seeds; `final.json` "
+             "\"stages\"), the run's CPU seconds and peak memory:", "",
+             "| budget | env | method | wall | CPU | peak MB | " + " | ".join(STAGES) + " |", "|---" * (6 + len(STAGES)) + "|"]
+    per_budget, total = {}, [0.0, 0.0]
+    for (e, m), runs in sorted(res.items()):
+        for budget in sorted({budget_of(f.get("config", {})) for f, _ in runs}):
+            fs = [f for f, _ in runs if budget_of(f.get("config", {})) == budget]
+            per_budget.setdefault(budget, {}).setdefault(m, []).extend(f["wall_s"] for f in fs)
+            total[0] += sum(f["wall_s"] for f in fs)
+            total[1] += sum(sum(v.get("cpu_s", 0.0) for v in f.get("stages", {}).values()) for f in fs)
+            fs = [f for f in fs if "stages" in f]  # (runs of older code have no stage clock)
+            if not fs:
+                continue
+            mean = lambda key: np.mean([key(f) for f in fs])  # noqa: E731
+            cpu = mean(lambda f: sum(v.get("cpu_s", 0.0) for v in f["stages"].values()))
+            lines.append(f"| {budget} | {e} | {m} | {mean(lambda f: f['wall_s']):.0f} | {cpu:.0f} | "
+                         f"{mean(lambda f: f['peak_rss_mb']):.0f} | " + " | ".join(
+                             f"{mean(lambda f: f['stages'].get(st, {}).get('wall_s', 0.0)):.1f}" for st in STAGES) + " |")
+    prepared = [json.load(open(p)) for p in sorted(glob.glob(os.path.join(glob.escape(out), "*", "_shared", "*",
+                                                                           "prepare.json")))]
+    prep_wall = sum(sum(v["wall_s"] for v in p["stages"].values()) for p in prepared)
+    prep_cpu = sum(sum(v.get("cpu_s", 0.0) for v in p["stages"].values()) for p in prepared)
+    methods = [m for m in (*pirig.METHODS, *ABLATIONS) if any(m in b for b in per_budget.values())]
+    lines += ["", "Wall seconds per run, min-max over envs and seeds:", "",
+              "| budget | " + " | ".join(METHOD_LABEL.get(m, m) for m in methods) + " |", "|---" * (1 + len(methods)) + "|"]
+    for budget, by_method in sorted(per_budget.items()):
+        lines.append(f"| {budget} | " + " | ".join(f"{min(by_method[m]):.0f}-{max(by_method[m]):.0f}" if m in by_method
+                                                   else "" for m in methods) + " |")
+    lines += ["", f"The job: {sum(len(r) for r in res.values())} runs, {total[0]:.0f} s of wall time and {total[1]:.0f} s "
+              f"of CPU summed over the runs, and {len(prepared)} shared preparations (data, judge, beta-VAE) "
+              f"{prep_wall:.0f} s wall, {prep_cpu:.0f} s CPU: {(total[0] + prep_wall) / 3600:.2f} h of one core."]
+    return lines
+
+
 def report(out):
     """Write OUT/report.md with Table 1, the figures and the ablations from whatever runs OUT holds."""
     res = load_results(out)
@@ -358,13 +429,108 @@ def report(out):
         lines += ["", "## Ablations of PI-RIG", "", "Differences from full PI-RIG are paired by seed (same seed: "
                   "same data, evaluation goals and resets), with a 95% t-interval.", ""]
         lines += [line for env_name in ablated for line in ablation_lines(res, env_name)]
-    lines += ["", "## Wall time per run (s)", "", "| env | method | mean wall s |", "|---|---|---|"]
-    lines += [f"| {e} | {m} | {np.mean([f['wall_s'] for f, _ in runs]):.0f} |" for (e, m), runs in sorted(res.items())]
-    total, n_runs = sum(f["wall_s"] for runs in res.values() for f, _ in runs), sum(len(runs) for runs in res.values())
-    lines += ["", f"Sum over the {n_runs} runs: {total:.0f} s ({total / 3600:.2f} h of one core each; the "
-              "collection and judge of each (env, seed), run before them, are not included)."]
+    lines += time_lines(res, out)
     pirig.write_atomic(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     return os.path.join(out, "report.md")
+
+
+# --- Benchmark: each hot stage's throughput beside the matmul ceiling of its own shapes ----------
+def gemm_shapes(fn):
+    """Run fn once; the (M, K, N, passes) of every Linear / Conv2d / ConvTranspose2d call in it, passes = 1 for the
+    forward product plus one per backward product (weight and input gradients) that autograd will compute."""
+    shapes = []
+
+    def hook(module, inputs, output):
+        if not isinstance(module, (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d)):
+            return
+        x, w = inputs[0], module.weight
+        passes = 1 + torch.is_grad_enabled() * (int(w.requires_grad) + int(x.requires_grad))
+        if isinstance(module, torch.nn.Linear):
+            shapes.append((x.numel() // x.shape[-1], x.shape[-1], w.shape[0], passes))
+        elif isinstance(module, torch.nn.Conv2d):  # im2col: (B*Ho*Wo) x (Cin*kh*kw) x Cout
+            shapes.append((output[:, 0].numel(), w[0].numel(), w.shape[0], passes))
+        elif isinstance(module, torch.nn.ConvTranspose2d):  # (B*Hi*Wi) x Cin x (Cout*kh*kw)
+            shapes.append((x[:, 0].numel(), w.shape[0], w[0].numel(), passes))
+
+    handle = torch.nn.modules.module.register_module_forward_hook(hook)
+    try:
+        fn()
+    finally:
+        handle.remove()
+    return shapes
+
+
+def best_seconds(fn, repeat=5, min_time=0.2):
+    """The fastest of `repeat` timings of fn (each averaged over enough calls to last min_time)."""
+    fn()
+    n = max(1, int(min_time / max(timed(fn), 1e-6)))
+    return min(timed(fn, n) for _ in range(repeat))
+
+
+def timed(fn, n=1):
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def ceiling_seconds(shapes):
+    """The time of the same matrix products alone (torch.mm, one thread): the stage's floor on this core."""
+    seconds = {}
+    for m, k, n, _ in shapes:
+        if (m, k, n) not in seconds:
+            a, b = torch.randn(m, k), torch.randn(k, n)
+            seconds[m, k, n] = best_seconds(lambda: torch.mm(a, b), repeat=3, min_time=0.02)
+    return sum(passes * seconds[m, k, n] for m, k, n, passes in shapes)
+
+
+def bench():
+    """python run_all.py --bench: each hot stage's throughput on this machine, beside its matmul ceiling."""
+    import agent
+    import vae
+    torch.set_num_threads(1)
+    env, rng = envs.make("pusher"), np.random.default_rng(0)
+    data = vae.prepare_data(envs.collect(env, 256, rng, pirig.physics.PHYSICS["pusher"].act, log=None))
+    td3 = agent.TD3(6, 6, 2)
+    batch = dict(obs=rng.standard_normal((256, 6), np.float32), goal=rng.standard_normal((256, 6), np.float32),
+                 next_obs=rng.standard_normal((256, 6), np.float32), action=rng.uniform(-1, 1, (256, 2)).astype(np.float32),
+                 reward=rng.standard_normal(256).astype(np.float32), done=np.zeros(256, np.float32))
+    models = {m: pirig.vae.build_vae(m, "pusher", env.camera_matrix(), data["state"]) for m in ("rig", "ccrig", "pirig")}
+    opts = {m: torch.optim.Adam(v.parameters(), 1e-3) for m, v in models.items()}
+
+    def vae_step(m):
+        loss, _ = models[m].loss(vae.make_batch(data, np.arange(64)))
+        opts[m].zero_grad()
+        loss.backward()
+        opts[m].step()
+
+    x1024 = np.concatenate([data["image"]] * 4)
+    x64, x1 = x1024[:64], x1024[:1]
+    stages = [("VAE fit, beta-VAE (RIG)", "images", 64, lambda: vae_step("rig")),
+              ("VAE fit, CC-VAE (CC-RIG)", "images", 64, lambda: vae_step("ccrig")),
+              ("VAE fit, p3-VAE (PI-RIG)", "images", 64, lambda: vae_step("pirig")),
+              ("TD3 update, batch 256", "updates", 1, lambda: td3.update(batch)),
+              ("encode, batch 64", "frames", 64, lambda: torch.no_grad()(models["rig"].encode)(x64)),
+              ("encode, batch 1", "frames", 1, lambda: torch.no_grad()(models["rig"].encode)(x1)),
+              ("encode, batch 1024", "frames", 1024, lambda: torch.no_grad()(models["rig"].encode)(x1024)),
+              ("Skew-Fit p(x), batch 32", "frames", 32, lambda: vae.skew_log_p(models["rig"], x64[:32], K=10)),
+              ("Skew-Fit p(x), batch 256", "frames", 256, lambda: vae.skew_log_p(models["rig"], x1024[:256], K=10)),
+              ("actor, batch 1", "calls", 1, lambda: td3.act(batch["obs"][0], batch["goal"][0]))]
+    print(f"run_all.py --bench: one torch thread, {cores()} cores here | stage: throughput | the same matrix "
+          "products alone | share of that ceiling")
+    for name, unit, n, fn in stages:
+        sec, floor = best_seconds(fn), ceiling_seconds(gemm_shapes(fn))
+        print(f"{name:26s} {n / sec:9.0f} {unit}/s | ceiling {n / floor:9.0f} {unit}/s | {floor / sec:4.0%}")
+    for name in envs.ENVS:
+        e = envs.make(name)
+        e.reset(seed=0)
+        a = rng.uniform(-1, 1, e.action_dim)
+        print(f"env step + 84x84 render, {name:9s} {1 / best_seconds(lambda: e.step(a)):7.0f} steps/s "
+              f"| step alone {1 / best_seconds(lambda: e.step(a, render=False)):7.0f} steps/s")
+        e.close()
+    band = best_seconds(lambda: pirig.band_pass(x64)) / 64
+    print(f"judge: band_pass {1 / band:.0f} frames/s")
+    env.close()
 
 
 # --- Command line -----------------------------------------------------------------------------
@@ -385,15 +551,19 @@ def parse_args(argv):
     p.add_argument("--ablations", action="store_true", help="PI-RIG and its ablations instead of --methods")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="seeds (default: 0 1 2; --quick: 0)")
     p.add_argument("--epochs", type=int, default=None, help="override the budget's RL epochs")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs, one torch thread each")
+    p.add_argument("--workers", type=int, default=cores(), help="parallel runs, one torch thread and one core each "
+                   "(default: the cores this machine gives the job)")
     p.add_argument("--out", default=None, help="results folder (default: results, --quick: results_quick)")
     p.add_argument("--shard", type=parse_shard, default=(0, 1), help="i/n: run only the i-th of n slices of the runs")
     p.add_argument("--report-only", action="store_true", help="only aggregate the finished runs under --out")
+    p.add_argument("--bench", action="store_true", help="print each hot stage's throughput beside its matmul ceiling")
     p.add_argument("--rejudge", action="store_true", help="re-judge the runs under --out from their saved VAEs (no RL)")
     args = p.parse_args(argv)
     for flag, value in (("--workers", args.workers), ("--epochs", args.epochs)):
         if value is not None and value < 1:
             p.exit(2, f"run_all.py: {flag} must be >= 1\n")
+    if args.workers is not None and args.workers > cores():
+        print(f"run_all.py: --workers {args.workers} is more than the {cores()} cores here: runs will slow each other")
     args.methods = ["pirig", *ABLATIONS] if args.ablations else args.methods
     args.budget = args.budget or ("quick" if args.quick else "default")
     args.seeds = args.seeds if args.seeds is not None else ([0] if args.budget == "quick" else [0, 1, 2])
@@ -403,6 +573,8 @@ def parse_args(argv):
 
 def main(argv=None):
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.bench:
+        return bench()
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # kill = Ctrl-C: the workers stop too
     for d in sorted(glob.glob(os.path.join(args.out, "*", "*", "seed*", "vae.pt"))) if args.rejudge else []:
         env_name, _, seed = d.split(os.sep)[-4:-1]  # OUT/<env>/<method>/seed<k>/vae.pt: a latent method's run

@@ -28,11 +28,8 @@ import vae
 torch.set_num_threads(1)  # the CI machine has 2 cores; tests are measured on one
 
 
-@pytest.fixture(autouse=True)
-def short_kl_warm_up(monkeypatch):
-    """The pipeline's beta-VAEs train >= 300 steps for their KL warm-up (vae.WARMUP_*); the tests' tiny fits 20."""
-    monkeypatch.setattr(vae, "WARMUP_HOLD", 10)
-    monkeypatch.setattr(vae, "WARMUP_STEPS", 10)
+# The pipeline's beta-VAEs train >= 300 steps for their KL warm-up (Config.kl_warmup); the tests' tiny fits 20
+SHORT_WARM_UP = (10, 10)
 
 
 # ==============================================================================================
@@ -936,12 +933,12 @@ def test_each_vae_loss_falls_on_real_frames(pusher_data, kind):
             return model.loss(fixed)[0].item()
 
     before = eval_loss()
-    vae.train_vae(model, data, epochs=3, batch_size=32, lr=2e-3, log=None)
+    vae.train_vae(model, data, epochs=3, batch_size=32, lr=2e-3, log=None, warm_up=SHORT_WARM_UP)
     after = eval_loss()
     assert after < 0.9 * before, (kind, before, after)
 
 
-def test_vae_check_flags_a_collapsed_encoder_not_a_fitted_one(pusher_data, monkeypatch):
+def test_vae_check_flags_a_collapsed_encoder_not_a_fitted_one(pusher_data):
     # a head that outputs a constant (all frames -> one code) is collapsed; a fitted beta-VAE is not, and
     # train_vae records the flag per epoch and trains past the 2 epochs asked until the KL warm-up is done
     data, _ = pusher_data
@@ -952,10 +949,8 @@ def test_vae_check_flags_a_collapsed_encoder_not_a_fitted_one(pusher_data, monke
         model.head.mu.weight.zero_(), model.head.mu.bias.fill_(0.3)
     check = vae.vae_check(model, data["image"])
     assert check["collapsed"] and check["std_mu"].max() < 1e-6 and check["spread"].shape == (4,)
-    monkeypatch.setattr(vae, "WARMUP_HOLD", 80)  # a shorter warm-up than the pipeline's, for time
-    monkeypatch.setattr(vae, "WARMUP_STEPS", 20)
-    model = vae.BetaVAE(4)
-    history = vae.train_vae(model, data, epochs=2, batch_size=32, log=None)
+    model = vae.BetaVAE(4)  # a shorter warm-up than the pipeline's, for time
+    history = vae.train_vae(model, data, epochs=2, batch_size=32, log=None, warm_up=(80, 20))
     check = vae.vae_check(model, data["image"])
     assert history[-1]["steps"] >= 100 and not history[-1]["collapsed"] and not check["collapsed"], history
     assert check["std_mu"].max() >= 0.05 and np.all(check["mean_sigma"] > 0)
@@ -973,7 +968,7 @@ def test_skew_log_p_gives_rare_images_lower_density():
         img[i, r:r + 14, c:c + 14] = 230
     torch.manual_seed(0)
     model = vae.BetaVAE(2)
-    vae.train_vae(model, {"image": img}, epochs=4, batch_size=32, lr=2e-3, log=None)
+    vae.train_vae(model, {"image": img}, epochs=4, batch_size=32, lr=2e-3, log=None, warm_up=SHORT_WARM_UP)
     logp = vae.skew_log_p(model, img, K=10, generator=torch.Generator().manual_seed(0))
     assert logp.shape == (n,) and torch.isfinite(logp).all()
     assert logp[rare].mean() < logp[~rare].mean()
@@ -1192,8 +1187,8 @@ def test_td3_her_learns_point_reaching_fast():
 # ==============================================================================================
 
 TINY = dict(n_collect=240, vae_epochs=1, beta_vae_epochs=1, vae_batch=32, epochs=2, steps_per_epoch=100, eval_goals=2,
-            validity_goals=24, judge_frames=240, regressor_epochs=1, n_candidates=16, skew_retrain_every=1,
-            skew_retrain_steps=2, skew_pool=48, skew_K=2)
+            validity_goals=24, judge_frames=240, judge_calib_frames=200, judge_sweeps=2, regressor_epochs=1,
+            n_candidates=16, skew_retrain_every=1, skew_retrain_steps=2, skew_pool=48, skew_K=2, kl_warmup=SHORT_WARM_UP)
 
 
 def tiny_config(seed=0, cache_dir=""):
@@ -1390,16 +1385,31 @@ def test_sampler_ablations_weight_candidates_by_P_R_or_nothing():
         np.testing.assert_allclose(w(P, R), expected[name])
 
 
+def test_ccrig_encode_with_its_context_computed_once_matches_the_full_encoder(all_envs):
+    env = all_envs["pusher"]
+    data = envs.collect(env, 12, np.random.default_rng(0), physics.PHYSICS["pusher"].act, log=None)
+    model = vae.build_vae("ccrig", "pusher", env.camera_matrix(), data["state"]).eval()
+    space = pirig.CCRIGGoals(env, model, pirig.Config(), np.random.default_rng(0), None)
+    x = data["image"]
+    for x0 in (x[0], x[3], x[::-1].copy()):  # one context for all (twice: the cache must refresh), then one each
+        ref = model.encode_dist(x, np.broadcast_to(x0, x.shape).copy())[0].detach().numpy()
+        np.testing.assert_allclose(space.encode(x, x0), ref, atol=1e-5)
+        np.testing.assert_allclose(space.encode(x[2], x0 if x0.ndim == 3 else x0[2]), ref[2], atol=1e-5)
+
+
 class ZeroAgent:
     def act(self, o, g):
-        return np.zeros(2, np.float32)
+        return np.zeros((len(o), 2), np.float32)
 
 
 def test_not_moved_reference_is_what_an_agent_that_never_acts_scores(all_envs):
     env = all_envs["pusher"]
     cfg = pirig.Config(eval_goals=4)
     space = pirig.OracleGoals(env, None, cfg, np.random.default_rng(0), None)
-    m = pirig.evaluate(env, space, ZeroAgent(), pirig.evaluation_goals(env, cfg), pirig.seeds_of(cfg))
+    eval_envs = [envs.make("pusher") for _ in range(cfg.eval_goals)]
+    m = pirig.evaluate(eval_envs, space, ZeroAgent(), pirig.evaluation_goals(env, cfg), pirig.seeds_of(cfg))
+    for e in eval_envs:
+        e.close()
     assert m["moved"] == 0.0
     assert m["object_distance"] == pytest.approx(m["not_moved_distance"], abs=2e-3)
     assert m["not_moved_distance"] > 0.05  # the goals are away from the start
@@ -1605,7 +1615,8 @@ def test_report_only_on_another_folder(tmp_path):
     run_all.main(["--report-only", "--out", str(tmp_path / "elsewhere")])
     report = (tmp_path / "elsewhere" / "report.md").read_text()
     assert "| Oracle | 1 |" in report and "0.050" in report
-    assert "Sum over the 1 runs: 5 s" in report  # the wall time of final.json
+    assert "The job: 1 runs, 5 s of wall time" in report  # the wall time of final.json
+    assert "| custom | 5-5 |" in report  # a final.json without its config: no budget's name
 
 
 def test_report_lists_judges_not_moved_reference_and_paired_ablations(tmp_path):

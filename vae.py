@@ -275,6 +275,11 @@ class ConditionalVAE(ImageVAE):
         """(mu_z, logvar_z) of q(z|x, x0), x and x0 stacked as 6 channels, and (mu_c, logvar_c) of q(c|x0)."""
         return (*self.head(self.encoder(torch.cat([x, x0], 1))), *self.context_dist(x0))
 
+    def encode_z(self, x, x0):
+        """mu_z of q(z|x, x0) alone (for a caller that knows c(x0) already); x0: one context frame or one per frame."""
+        x = as_image_tensor(x)
+        return self.head(self.encoder(torch.cat([x, as_image_tensor(x0).expand_as(x)], 1)))[0]
+
     def encode_dist(self, x, x0=None):
         """(mu, logvar) of the full latent [z, c]; without x0 a frame is its own context."""
         x = as_image_tensor(x)
@@ -670,24 +675,22 @@ def vae_check(model, images, context=None, max_frames: int = 500, collapse_std: 
             "collapsed": bool(std_mu.max() < collapse_std), "active": int((std_mu >= 0.3).sum())}
 
 
-# KL warm-up of a BetaVAE / ConditionalVAE in train_vae: weight 0 for WARMUP_HOLD steps (the encoder leaves
-# the mean frame in ~50-100), then linear to 1 over WARMUP_STEPS; it trains at least their sum of steps
-WARMUP_HOLD, WARMUP_STEPS = 100, 200
-
-
-def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print, seed: int = 0):
-    """Adam on model.loss over `data` -> history (a dict per epoch, logged); a BetaVAE / ConditionalVAE trains on past
-    `epochs` until its KL warm-up is done; the last row holds vae_check's `collapsed` on 500 training frames."""
+def train_vae(model, data, epochs: int, batch_size: int = 64, lr: float = 1e-3, log=print, seed: int = 0,
+              warm_up=(100, 200)):
+    """Adam on model.loss over `data` -> history (a dict per epoch, logged). A BetaVAE / ConditionalVAE's KL weight is
+    0 for warm_up[0] steps (the encoder leaves the mean frame in ~50-100), then ramps linearly to 1 over warm_up[1]; it
+    trains past `epochs` until that is done. The last row holds vae_check's `collapsed` on 500 training frames."""
+    hold, ramp = warm_up
     data = prepare_data(data, seed=seed)
     fit_mean_image(model, data["image"])
     rng, opt = np.random.default_rng(seed), torch.optim.Adam(model.parameters(), lr=lr)
     history, t_start, steps, epoch = [], time.time(), 0, 0
-    warm_up = isinstance(model, (BetaVAE, ConditionalVAE))
+    kl_warm_up = isinstance(model, (BetaVAE, ConditionalVAE))
     model.train()
-    while epoch < epochs or (warm_up and steps < WARMUP_HOLD + WARMUP_STEPS):
+    while epoch < epochs or (kl_warm_up and steps < hold + ramp):
         sums, count, t0, n_img = {}, 0, time.time(), 0
         for idx in batch_indices(data, batch_size, rng, getattr(model, "labelled_share", None)):
-            model.kl_scale = min(1.0, max(0, steps - WARMUP_HOLD) / WARMUP_STEPS) if warm_up else 1.0
+            model.kl_scale = min(1.0, max(0, steps - hold) / max(ramp, 1)) if kl_warm_up else 1.0
             loss, info = model.loss(make_batch(data, idx))
             opt.zero_grad()
             loss.backward()
