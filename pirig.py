@@ -818,25 +818,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     history, t_env, owed, t_rl = [], 0, 0.0, time.time()
     for epoch in range(1, cfg.epochs + 1):
         t_epoch, steps0 = time.time(), t_env
-        n_episodes = -(-(epoch * cfg.steps_per_epoch - t_env) // H)
-        seeds_ep = rng.integers(2 ** 31, size=n_episodes)
-        # A share explore_starts of training episodes starts from an exploration start; evaluations never do
-        explore = rng.random(n_episodes) < cfg.explore_starts
-        with clock("goal_sampling"):
-            space.begin_epoch(seeds_ep, explore)
-        for k, seed in enumerate(seeds_ep):
-            with clock("env_steps"):
-                obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]), render=space.latent)
-                o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
-                buffer.add_episode(o, ag, acts, goal, images=imgs)
-            t_env += len(acts)
-            # Eq. (2): the gradient steps owed for this episode's env steps, on HER-relabelled batches
-            if t_env >= min(cfg.td3.start_steps, cfg.td3.batch_size):
-                owed += cfg.td3.updates_per_step * len(acts)
-                with clock("td3_updates"):
-                    while owed >= 1:
-                        agent.update(buffer.sample(cfg.td3.batch_size, rng))
-                        owed -= 1
+        t_env, owed = rl_epoch(epoch, env, space, agent, buffer, cfg, rng, t_env, owed, clock)
         with clock("skewfit_retrain" if method == "skewfit" else "end_epoch"):
             space.end_epoch(epoch, buffer)
         # Stage 4: evaluation on the fixed goals
@@ -867,6 +849,31 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     for e in (env, *eval_envs):
         e.close()
     return final
+
+
+def rl_epoch(epoch, env, space, agent, buffer, cfg, rng, t_env, owed, clock):
+    """Stage 3, one epoch: training episodes toward the method's goals up to epoch * steps_per_epoch env steps, each
+    followed by the gradient steps it owes (Eq. 2, `owed` carries a fraction over) -> (env steps so far, owed)."""
+    n_episodes = -(-(epoch * cfg.steps_per_epoch - t_env) // env.max_episode_steps)
+    seeds_ep = rng.integers(2 ** 31, size=n_episodes)
+    # A share explore_starts of training episodes starts from an exploration start; evaluations never do
+    explore = rng.random(n_episodes) < cfg.explore_starts
+    with clock("goal_sampling"):
+        space.begin_epoch(seeds_ep, explore)
+    for k, seed in enumerate(seeds_ep):
+        with clock("env_steps"):
+            obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]), render=space.latent)
+            o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
+            buffer.add_episode(o, ag, acts, goal, images=imgs)
+        t_env += len(acts)
+        # Eq. (2): the gradient steps owed for this episode's env steps, on HER-relabelled batches
+        if t_env >= min(cfg.td3.start_steps, cfg.td3.batch_size):
+            owed += cfg.td3.updates_per_step * len(acts)
+            with clock("td3_updates"):
+                while owed >= 1:
+                    agent.update(buffer.sample(cfg.td3.batch_size, rng))
+                    owed -= 1
+    return t_env, owed
 
 
 def run_episode(env, space, agent, k, obs, rng, random_steps=0):

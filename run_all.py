@@ -128,8 +128,10 @@ def _worker(job):
     env_name, name, seed = run
     cfg, t0 = budget_config(budget, seed, out, env_name, epochs), time.time()
     if kind == "prepare":
-        stages = pirig.prepare_shared(env_name, cfg, beta_vae=beta, log=lambda s: print(s, flush=True))
-        pirig.write_atomic(os.path.join(cfg.cache_dir, "prepare.json"), json.dumps(stages, indent=1))
+        stages, path = pirig.prepare_shared(env_name, cfg, beta_vae=beta, log=lambda s: print(s, flush=True)), \
+            os.path.join(cfg.cache_dir, "prepare.json")
+        if not os.path.exists(path) or cpu_seconds(stages) > cpu_seconds(read_json(path)):
+            pirig.write_atomic(path, json.dumps(stages, indent=1))  # the maker's clock, not that of a shard waiting
         return kind, run, time.time() - t0
     d = run_dir(out, *run)
     os.makedirs(d, exist_ok=True)
@@ -140,6 +142,16 @@ def _worker(job):
                 print(s.replace(f"[{method}/", f"[{name}/", 1), file=stream, flush=True)
         pirig.train(env_name, method, dataclasses.replace(cfg, **overrides), d, log=log)
     return kind, run, time.time() - t0
+
+
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def cpu_seconds(clock):
+    """The CPU seconds summed over the stages of a stage clock's summary (pirig.StageClock)."""
+    return sum(v.get("cpu_s", 0.0) for v in clock.get("stages", {}).values())
 
 
 def cores():
@@ -367,19 +379,19 @@ def time_lines(res, out):
             fs = [f for f, _ in runs if budget_of(f.get("config", {})) == budget]
             per_budget.setdefault(budget, {}).setdefault(m, []).extend(f["wall_s"] for f in fs)
             total[0] += sum(f["wall_s"] for f in fs)
-            total[1] += sum(sum(v.get("cpu_s", 0.0) for v in f.get("stages", {}).values()) for f in fs)
+            total[1] += sum(cpu_seconds(f) for f in fs)
             fs = [f for f in fs if "stages" in f]  # (runs of older code have no stage clock)
             if not fs:
                 continue
             mean = lambda key: np.mean([key(f) for f in fs])  # noqa: E731
-            cpu = mean(lambda f: sum(v.get("cpu_s", 0.0) for v in f["stages"].values()))
+            cpu = mean(cpu_seconds)
             lines.append(f"| {budget} | {e} | {m} | {mean(lambda f: f['wall_s']):.0f} | {cpu:.0f} | "
                          f"{mean(lambda f: f['peak_rss_mb']):.0f} | " + " | ".join(
                              f"{mean(lambda f: f['stages'].get(st, {}).get('wall_s', 0.0)):.1f}" for st in STAGES) + " |")
-    prepared = [json.load(open(p)) for p in sorted(glob.glob(os.path.join(glob.escape(out), "*", "_shared", "*",
+    prepared = [read_json(p) for p in sorted(glob.glob(os.path.join(glob.escape(out), "*", "_shared", "*",
                                                                            "prepare.json")))]
     prep_wall = sum(sum(v["wall_s"] for v in p["stages"].values()) for p in prepared)
-    prep_cpu = sum(sum(v.get("cpu_s", 0.0) for v in p["stages"].values()) for p in prepared)
+    prep_cpu = sum(cpu_seconds(p) for p in prepared)
     methods = [m for m in (*pirig.METHODS, *ABLATIONS) if any(m in b for b in per_budget.values())]
     lines += ["", "Wall seconds per run, min-max over envs and seeds:", "",
               "| budget | " + " | ".join(METHOD_LABEL.get(m, m) for m in methods) + " |", "|---" * (1 + len(methods)) + "|"]
