@@ -116,8 +116,10 @@ def shard(runs, i, n):
 
 
 # --- Running (plumbing): one process per run, one torch thread each ---------------------------
-# The order in which runs start, longest first (their wall times at the default budget), so that no long run starts last
-RUN_ORDER = ("skewfit", "ccrig", "pirig", *ABLATIONS, "rig", "oracle")
+# The order in which runs start: longest first at the default budget (the report's stage table), so that no long run
+# starts last; Skew-Fit and RIG start from the beta-VAE that their (env, seed)'s prepare job fits, so they go after
+# the runs that need only its data (none waits for it while a core idles)
+RUN_ORDER = ("ccrig", "pirig", *ABLATIONS, "skewfit", "rig", "oracle")
 
 
 def _worker(job):
