@@ -7,12 +7,15 @@
     python run_all.py --shard 3/10            # the 4th of 10 slices of the runs (a cluster job array)
     python run_all.py --report-only --out DIR # aggregate whatever DIR holds
     python run_all.py --rejudge --out DIR     # the goal validity of DIR's runs again, under this code's judge
+    python run_all.py --bench                 # each hot stage's throughput beside its matmul ceiling, this machine
 
 Results layout: OUT/<env>/<method or ablation>/seed<k>/{progress.csv, final.json, vae.pt, agent.pt, imagined_goals.png,
-reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches the data and the validity judge every method of that
-(env, seed) shares. A run with final.json is skipped on rerun; files are written atomically, so an interrupted run_all
-restarts the unfinished runs cleanly. OUT/report.md holds Table 1 (mean and 95% CI over seeds), the goal validity rates,
-the ablations and the figures. This module contains no algorithm code: it calls pirig.train.
+reconstructions.png, log.txt}; OUT/<env>/_shared/seed<k>/ caches what the methods of that (env, seed) share: the data,
+the validity judge, RIG's beta-VAE (Skew-Fit's start), each made once under a lock file, and prepare.json (the stage
+clock of making them). A run with final.json is skipped on rerun; files are written atomically, so an interrupted
+run_all restarts the unfinished runs cleanly. OUT/report.md holds Table 1 (mean and 95% CI over seeds), the goal
+validity rates, the ablations, the figures and where the time went. This module contains no algorithm code: it calls
+pirig.train.
 """
 import argparse
 import csv
