@@ -73,6 +73,7 @@ class Config:
     eval_goals: int = arg(10, "fixed evaluation goals (the same for every method)")
     eval_seed: int = arg(10_000, "seed of the evaluation goals and resets, separate from training")
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate (0: no judge)")
+    check_frames: int = arg(500, "exploration frames of the VAE check (vae_check)")
     judge_frames: int = arg(2000, "exploration frames of the validity judge's own (the same at every budget)")
     judge_calib_frames: int = arg(2000, "frames of the judge's calibration exploration (every 5th is used)")
     judge_sweeps: int = arg(5, "coordinate-descent sweeps of the judge's render-and-compare")
@@ -212,12 +213,13 @@ def fit_vae(method, env, data, cfg, log=print):
 
 
 @torch.no_grad()
-def vae_check(space, env, cfg, n=500, log=print):
-    """Are the method's prior goals goals? On n frames of an exploration no VAE trains on (the judge's calibration
-    seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part (envs.part_masks), the share
+def vae_check(space, env, cfg, log=print):
+    """Are the method's prior goals goals? On cfg.check_frames frames of an exploration no VAE trains on (the judge's
+    calibration seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part (envs.part_masks), the share
     of real frames and of decoded prior samples z ~ p(z) showing it (>= 4 px), and the median distance (px) of its
     centroid in a frame from that in the frame's reconstruction (84 px where the reconstruction lacks it)."""
     act = physics.PHYSICS[env.name].act
+    n = cfg.check_frames
     frames = envs.collect(env, n, np.random.default_rng(seeds_of(cfg).judge_calib), act, log=None)
     x, model = frames["image"], space.model
     x0 = (x[vae.prepare_data(frames)["x0_index"]],) if isinstance(space, CCRIGGoals) else ()  # CC-RIG's context

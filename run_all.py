@@ -54,9 +54,9 @@ ENV_LABEL = {"pusher": "Pusher", "reacher": "Reacher", "pickplace": "Pick-and-Pl
 # Budgets: overrides of pirig.Config (and of its TD3Config under "td3")
 BUDGETS = {
     # a smoke test: every stage once, in minutes, with a smaller validity judge (500 frames, 3 sweeps, 50 goals
-    # judged), a 30-step KL warm-up and one Skew-Fit retrain (after epoch 2)
+    # judged) and VAE check (200 frames), a 30-step KL warm-up and one Skew-Fit retrain (after epoch 2)
     "quick": dict(n_collect=1000, vae_epochs=2, beta_vae_epochs=2, kl_warmup=(10, 20), epochs=3, steps_per_epoch=250,
-                  eval_goals=5, validity_goals=50, judge_frames=500, judge_calib_frames=1000, judge_sweeps=3,
+                  eval_goals=5, validity_goals=50, check_frames=200, judge_frames=500, judge_calib_frames=1000, judge_sweeps=3,
                   regressor_epochs=4, skew_retrain_every=2, skew_retrain_steps=20, skew_pool=200, n_candidates=50,
                   td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
     # every comparison at a few hours' scale (3 envs x 5 methods x 3 seeds on 2 workers); the beta-VAE
@@ -183,9 +183,9 @@ def execute(runs, budget, out, workers, epochs=None):
     t0, pool, done = time.time(), None, 0
     if workers == 1 or len(jobs) <= 1:  # in this process: simplest to debug
         results = map(_worker, jobs)
-    else:  # each run in a fresh process forked from a server that imported the code once (no import per run)
+    else:  # each run in a fresh process forked from a server that imported the modules once (not once per run)
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["pirig"])
+        ctx.set_forkserver_preload(["run_all", "torch._dynamo"])  # (torch.optim imports torch._dynamo: 1.6 s a run)
         pool = ctx.Pool(min(workers, len(jobs)), maxtasksperchild=1)
         results = pool.imap_unordered(_worker, jobs)
     try:

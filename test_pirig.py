@@ -1187,8 +1187,8 @@ def test_td3_her_learns_point_reaching_fast():
 # ==============================================================================================
 
 TINY = dict(n_collect=240, vae_epochs=1, beta_vae_epochs=1, vae_batch=32, epochs=2, steps_per_epoch=100, eval_goals=2,
-            validity_goals=24, judge_frames=240, judge_calib_frames=200, judge_sweeps=2, regressor_epochs=1,
-            n_candidates=16, skew_retrain_every=1, skew_retrain_steps=2, skew_pool=48, skew_K=2, kl_warmup=SHORT_WARM_UP)
+            validity_goals=24, check_frames=100, judge_frames=240, judge_calib_frames=200, judge_sweeps=2,
+            regressor_epochs=1, n_candidates=16, skew_retrain_every=1, skew_retrain_steps=2, skew_pool=48, skew_K=2, kl_warmup=SHORT_WARM_UP)
 
 
 def tiny_config(seed=0, cache_dir=""):
@@ -1654,9 +1654,9 @@ COURSEWORK_CHECKS = {"rk4_euler": "rk4_global", "stop_gradient": "stops_gradient
 
 
 def _pytest_in(folder, select):
-    """Return code of `pytest -k select` on the test file copied into folder (1: some test failed)."""
-    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-k", select,
-                           "test_pirig.py"], cwd=folder, capture_output=True).returncode
+    """`pytest -k select` on the test file copied into folder, started -> its process (returncode 1: a test failed)."""
+    return subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-k", select,
+                             "test_pirig.py"], cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def test_every_coursework_patch_applies_and_flips_its_check(tmp_path):
@@ -1672,10 +1672,13 @@ def test_every_coursework_patch_applies_and_flips_its_check(tmp_path):
         return tmp_path / name
 
     checks = [c for c in COURSEWORK_CHECKS.values() if c]
-    assert _pytest_in(copy_code("unpatched"), " or ".join(f"({c})" for c in checks)) == 0  # all pass here
-    for name, check in COURSEWORK_CHECKS.items():
+    runs = {"unpatched": _pytest_in(copy_code("unpatched"), " or ".join(f"({c})" for c in checks))}  # all pass here
+    for name, check in COURSEWORK_CHECKS.items():  # all at once: the suite's own process leaves a core idle
         copy, patch = copy_code(name), os.path.join(folder, f"{name}.patch")
         subprocess.run(["git", "apply", "--check", patch], cwd=copy, check=True)
         if check:
             subprocess.run(["git", "apply", patch], cwd=copy, check=True)
-            assert _pytest_in(copy, check) == 1, f"{name}.patch leaves its check ({check}) passing"
+            runs[name] = _pytest_in(copy, check)
+    assert runs.pop("unpatched").wait() == 0
+    for name, run in runs.items():
+        assert run.wait() == 1, f"{name}.patch leaves its check ({COURSEWORK_CHECKS[name]}) passing"
