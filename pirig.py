@@ -148,11 +148,12 @@ def cached(path, make, load, save):
 
 
 class StageClock:
-    """Wall and process-CPU seconds per stage of a run: `with clock("td3_updates"): ...` adds the block's time to that
-    stage. summary() -> final.json's "stages" (with "other": the wall time in no stage) and the process's peak memory."""
+    """Wall and process-CPU seconds per stage of a run: `with clock("td3_updates"): ...` adds the block's time to
+    that stage. summary() -> final.json's "stages" (with "other": the wall time in no stage) and the peak memory."""
 
     def __init__(self):
         self.seconds, self.start = {}, time.perf_counter()
+        peak_rss_mb(reset=True)
 
     @contextlib.contextmanager
     def __call__(self, stage):
@@ -169,9 +170,17 @@ class StageClock:
         return dict(stages={**stages, "other": dict(wall_s=round(other, 2))}, peak_rss_mb=peak_rss_mb())
 
 
-def peak_rss_mb():
-    """The peak resident memory of this process so far, MB (Linux reports ru_maxrss in kB)."""
-    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+def peak_rss_mb(reset=False):
+    """The peak resident memory of this process, MB: Linux's VmHWM, which reset=True (a run's start) sets back to the
+    memory in use, so that runs in one process each report their own; elsewhere ru_maxrss (since the process began)."""
+    try:
+        if reset:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+        with open("/proc/self/status") as f:
+            return round(next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024, 1)  # kB
+    except (OSError, StopIteration):
+        return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 # --- Stages 1-2: data and the method's VAE ----------------------------------------------------
@@ -215,9 +224,9 @@ def fit_vae(method, env, data, cfg, log=print):
 @torch.no_grad()
 def vae_check(space, env, cfg, log=print):
     """Are the method's prior goals goals? On cfg.check_frames frames of an exploration no VAE trains on (the judge's
-    calibration seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part (envs.part_masks), the share
-    of real frames and of decoded prior samples z ~ p(z) showing it (>= 4 px), and the median distance (px) of its
-    centroid in a frame from that in the frame's reconstruction (84 px where the reconstruction lacks it)."""
+    calibration seed): vae.vae_check (posterior spread per latent dim, collapse) and, per moving part (envs.part_masks),
+    the share of real frames and of decoded prior samples z ~ p(z) showing it (>= 4 px), and the median distance (px)
+    of its centroid in a frame from that in the frame's reconstruction (84 px where the reconstruction lacks it)."""
     act = physics.PHYSICS[env.name].act
     n = cfg.check_frames
     frames = envs.collect(env, n, np.random.default_rng(seeds_of(cfg).judge_calib), act, log=None)
@@ -628,9 +637,10 @@ def band_pass(images, fine=2.0, coarse=8.0):
 def render_compare(judge, env, images, start=None, valid=True):
     """Render-and-compare: the valid simulator state that best explains each image, and how well -> (distances (B,),
     renders (B, 84, 84, 3) uint8, states). Start from `start` or the judge's reading, moved to the nearest valid state
-    (env.nearest_valid); refine it by coordinate descent on the distance, steps from 2x the regressor's error on new
-    frames per component, halved each of judge["sweeps"]. Distance: L2 between image and render after band_pass. valid=False: over
-    states of any kind, nothing projected (a puck inside the hand, a joint past its limit)."""
+    (env.nearest_valid); refine it by coordinate descent on the distance, steps from 4x the regressor's error on new
+    frames per component, halved at each of judge["sweeps"] sweeps. Distance: L2 between image and render after
+    band_pass. valid=False: over states of any kind, nothing projected (a puck inside the hand, a joint past its
+    limit)."""
     project = env.nearest_valid if valid else (lambda s: np.asarray(s, np.float32))
     target = band_pass(images)
 

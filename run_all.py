@@ -20,6 +20,7 @@ pirig.train.
 import argparse
 import csv
 import dataclasses
+import fcntl
 import glob
 import json
 import math
@@ -133,10 +134,8 @@ def _worker(job):
     env_name, name, seed = run
     cfg, t0 = budget_config(budget, seed, out, env_name, epochs), time.time()
     if kind == "prepare":
-        stages, path = pirig.prepare_shared(env_name, cfg, beta_vae=beta, log=lambda s: print(s, flush=True)), \
-            os.path.join(cfg.cache_dir, "prepare.json")
-        if not os.path.exists(path) or cpu_seconds(stages) > cpu_seconds(read_json(path)):
-            pirig.write_atomic(path, json.dumps(stages, indent=1))  # the maker's clock, not that of a shard waiting
+        clock = pirig.prepare_shared(env_name, cfg, beta_vae=beta, log=lambda s: print(s, flush=True))
+        record_prepare(os.path.join(cfg.cache_dir, "prepare.json"), clock)
         return kind, run, time.time() - t0
     d = run_dir(out, *run)
     os.makedirs(d, exist_ok=True)
@@ -147,6 +146,19 @@ def _worker(job):
                 print(s.replace(f"[{method}/", f"[{name}/", 1), file=stream, flush=True)
         pirig.train(env_name, method, dataclasses.replace(cfg, **overrides), d, log=log)
     return kind, run, time.time() - t0
+
+
+def record_prepare(path, clock):
+    """Merge a prepare job's stage clock into path: per stage, the clock of the job that made it (the one with the most
+    CPU seconds), not that of a shard that waited for it or loaded it."""
+    with open(f"{path}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        old = read_json(path) if os.path.exists(path) else dict(stages={}, peak_rss_mb=0.0)
+        most = lambda v: (v.get("cpu_s", -1.0), v.get("wall_s", -1.0))  # noqa: E731 ("other" has no CPU seconds)
+        stages = {k: max(old["stages"].get(k, {}), clock["stages"].get(k, {}), key=most)
+                  for k in {**old["stages"], **clock["stages"]}}
+        pirig.write_atomic(path, json.dumps(dict(stages=stages, peak_rss_mb=max(old["peak_rss_mb"],
+                                                                                  clock["peak_rss_mb"])), indent=1))
 
 
 def read_json(path):
@@ -317,9 +329,12 @@ def validity_lines(res, env_name):
         judges.update({f["seed"]: f for f in finals})
     lines.append("")
     for seed, f in sorted(judges.items()):
+        c = f.get("config", {})
+        size = (f"; {c['judge_frames']} frames of its own, {c.get('judge_sweeps', 5)} sweeps" if "judge_frames" in c
+                else "") + (" (`--quick`'s smaller judge: a smoke test)" if budget_of(c) == "quick" else "")
         lines.append(f"- judge of seed {seed}: accepts {f['judge_real_accept']:.2f} of new real frames and "
                      f"{f['judge_empty_accept']:.0f} of the empty scene (tau {f['judge_tau']:.3f}); regressor "
-                     "error " + ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()))
+                     "error " + ", ".join(f"{n} {v:.4f}" for n, v in f["regressor_error"].items()) + size)
     return lines + [""]
 
 
@@ -377,7 +392,8 @@ def time_lines(res, out):
     time per method, and the job's total wall and CPU time with the shared preparation of each (env, seed)."""
     lines = ["", "## Where the time goes", "", "Wall seconds per run and stage (mean over seeds; `final.json` "
              "\"stages\"), the run's CPU seconds and peak memory:", "",
-             "| budget | env | method | wall | CPU | peak MB | " + " | ".join(STAGES) + " |", "|---" * (6 + len(STAGES)) + "|"]
+             "| budget | env | method | wall | CPU | peak MB | " + " | ".join(STAGES) + " |",
+             "|---" * (6 + len(STAGES)) + "|"]
     per_budget, total = {}, [0.0, 0.0]
     for (e, m), runs in sorted(res.items()):
         for budget in sorted({budget_of(f.get("config", {})) for f, _ in runs}):
@@ -389,23 +405,23 @@ def time_lines(res, out):
             if not fs:
                 continue
             mean = lambda key: np.mean([key(f) for f in fs])  # noqa: E731
-            cpu = mean(cpu_seconds)
-            lines.append(f"| {budget} | {e} | {m} | {mean(lambda f: f['wall_s']):.0f} | {cpu:.0f} | "
-                         f"{mean(lambda f: f['peak_rss_mb']):.0f} | " + " | ".join(
-                             f"{mean(lambda f: f['stages'].get(st, {}).get('wall_s', 0.0)):.1f}" for st in STAGES) + " |")
+            stages = [f"{mean(lambda f: f['stages'].get(st, {}).get('wall_s', 0.0)):.1f}" for st in STAGES]
+            lines += [f"| {budget} | {e} | {m} | {mean(lambda f: f['wall_s']):.0f} | {mean(cpu_seconds):.0f} | "
+                      f"{mean(lambda f: f['peak_rss_mb']):.0f} | " + " | ".join(stages) + " |"]
     prepared = [read_json(p) for p in sorted(glob.glob(os.path.join(glob.escape(out), "*", "_shared", "*",
-                                                                           "prepare.json")))]
+                                                                    "prepare.json")))]
     prep_wall = sum(sum(v["wall_s"] for v in p["stages"].values()) for p in prepared)
-    prep_cpu = sum(cpu_seconds(p) for p in prepared)
     methods = [m for m in (*pirig.METHODS, *ABLATIONS) if any(m in b for b in per_budget.values())]
     lines += ["", "Wall seconds per run, min-max over envs and seeds:", "",
-              "| budget | " + " | ".join(METHOD_LABEL.get(m, m) for m in methods) + " |", "|---" * (1 + len(methods)) + "|"]
+              "| budget | " + " | ".join(METHOD_LABEL.get(m, m) for m in methods) + " |",
+              "|---" * (1 + len(methods)) + "|"]
     for budget, by_method in sorted(per_budget.items()):
-        lines.append(f"| {budget} | " + " | ".join(f"{min(by_method[m]):.0f}-{max(by_method[m]):.0f}" if m in by_method
-                                                   else "" for m in methods) + " |")
-    lines += ["", f"The job: {sum(len(r) for r in res.values())} runs, {total[0]:.0f} s of wall time and {total[1]:.0f} s "
-              f"of CPU summed over the runs, and {len(prepared)} shared preparations (data, judge, beta-VAE) "
-              f"{prep_wall:.0f} s wall, {prep_cpu:.0f} s CPU: {(total[0] + prep_wall) / 3600:.2f} h of one core."]
+        lines.append(f"| {budget} | " + " | ".join(f"{min(by_method[m]):.0f}-{max(by_method[m]):.0f}"
+                                                   if m in by_method else "" for m in methods) + " |")
+    lines += ["", f"The job: {sum(len(r) for r in res.values())} runs, {total[0]:.0f} s of wall time and "
+              f"{total[1]:.0f} s of CPU summed over the runs, and {len(prepared)} shared preparations (data, judge, "
+              f"beta-VAE) {prep_wall:.0f} s wall, {sum(map(cpu_seconds, prepared)):.0f} s CPU: "
+              f"{(total[0] + prep_wall) / 3600:.2f} h of one core."]
     return lines
 
 
@@ -510,9 +526,11 @@ def bench():
     data = vae.prepare_data(envs.collect(env, 256, rng, pirig.physics.PHYSICS["pusher"].act, log=None))
     td3 = agent.TD3(6, 6, 2)
     batch = dict(obs=rng.standard_normal((256, 6), np.float32), goal=rng.standard_normal((256, 6), np.float32),
-                 next_obs=rng.standard_normal((256, 6), np.float32), action=rng.uniform(-1, 1, (256, 2)).astype(np.float32),
+                 next_obs=rng.standard_normal((256, 6), np.float32),
+                 action=rng.uniform(-1, 1, (256, 2)).astype(np.float32),
                  reward=rng.standard_normal(256).astype(np.float32), done=np.zeros(256, np.float32))
-    models = {m: pirig.vae.build_vae(m, "pusher", env.camera_matrix(), data["state"]) for m in ("rig", "ccrig", "pirig")}
+    models = {m: pirig.vae.build_vae(m, "pusher", env.camera_matrix(), data["state"])
+              for m in ("rig", "ccrig", "pirig")}
     opts = {m: torch.optim.Adam(v.parameters(), 1e-3) for m, v in models.items()}
 
     def vae_step(m):

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -1211,6 +1212,10 @@ def test_every_method_runs_end_to_end(method, tmp_path, shared_cache):
     for k in ("object_distance", "hand_distance", "image_distance", "success"):
         assert np.isfinite(final[k]), k
     assert np.isfinite(final["vae_distance"]) == (method != "oracle")
+    stages = final["stages"]  # the stage clock: its stages and "other" add up to the run's wall time
+    assert {"env_steps", "td3_updates", "evaluation", "other"} <= set(stages) and final["peak_rss_mb"] > 100
+    assert abs(sum(v["wall_s"] for v in stages.values()) - final["wall_s"]) < 0.5
+    assert ("skewfit_retrain" in stages) == (method == "skewfit") and ("judge" in stages) == (method != "oracle")
     if method != "oracle":
         assert 0.0 <= final["goal_validity_rate"] <= 1.0
         assert os.path.exists(tmp_path / "imagined_goals.png")
@@ -1559,6 +1564,8 @@ def test_run_all_writes_report_and_skips_finished_runs(tmp_path, tiny_budget, ca
     assert "| RIG | 1 |" in report and "| Oracle | 1 |" in report
     assert "## VAE check" in report and "| RIG | 0 of 1 | " in report  # the collapse guard's column
     assert "0.144" in report  # the paper's RIG pusher object distance beside ours
+    assert "`--quick`'s smaller judge" in report and "| quick | pusher | rig |" in report  # the stage table
+    assert "1 shared preparations" in report  # pusher's prepare.json
     stamp = os.path.getmtime(os.path.join(out, "pusher", "rig", "seed0", "final.json"))
     capsys.readouterr()
     run_all.main(argv)
@@ -1682,3 +1689,32 @@ def test_every_coursework_patch_applies_and_flips_its_check(tmp_path):
     assert runs.pop("unpatched").wait() == 0
     for name, run in runs.items():
         assert run.wait() == 1, f"{name}.patch leaves its check ({COURSEWORK_CHECKS[name]}) passing"
+
+
+def test_prepare_clock_keeps_per_stage_the_job_that_made_it(tmp_path):
+    # two shards prepared one (env, seed): one made the data and the judge, the other waited, then fitted the beta-VAE
+    path = str(tmp_path / "prepare.json")
+    maker = dict(stages=dict(data=dict(wall_s=9.0, cpu_s=8.5), judge=dict(wall_s=60.0, cpu_s=59.0),
+                             other=dict(wall_s=0.1)), peak_rss_mb=700.0)
+    waiter = dict(stages=dict(data=dict(wall_s=9.5, cpu_s=0.1), vae_fit=dict(wall_s=30.0, cpu_s=29.0),
+                              judge=dict(wall_s=40.0, cpu_s=0.2)), peak_rss_mb=900.0)
+    for clock in (maker, waiter):
+        run_all.record_prepare(path, clock)
+    merged = json.loads(open(path).read())
+    assert merged["stages"] == dict(data=maker["stages"]["data"], judge=maker["stages"]["judge"],
+                                    vae_fit=waiter["stages"]["vae_fit"], other=maker["stages"]["other"])
+    assert merged["peak_rss_mb"] == 900.0 and run_all.cpu_seconds(merged) == 8.5 + 59.0 + 29.0
+
+
+def test_stage_clock_adds_up_per_stage_and_each_run_reports_its_own_peak_memory():
+    clock = pirig.StageClock()
+    with clock("a"):
+        big = np.ones(400_000_000 // 8)  # 400 MB touched
+        time.sleep(0.05)
+    with clock("a"):
+        time.sleep(0.05)  # wall time, no CPU
+    del big
+    first = clock.summary()
+    assert first["stages"]["a"]["wall_s"] >= 0.1 and first["stages"]["a"]["cpu_s"] < first["stages"]["a"]["wall_s"]
+    second = pirig.StageClock().summary()  # the next run in this process: its peak, not the first's
+    assert first["peak_rss_mb"] - second["peak_rss_mb"] > 300
