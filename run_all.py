@@ -447,7 +447,9 @@ def report(out):
               "image if the valid one explains it within tau as well (tau from real frames per env and seed), better "
               "than the empty scene and no worse than with any one moving part hidden. Reconstructions: its ceiling.", ""]
     lines += [line for env_name in env_names for line in validity_lines(res, env_name)]
-    lines += ["## VAE check: are the prior goals goals?", "", "On 500 frames no VAE trained on: the aggregate "
+    frames = sorted({f.get("config", {}).get("check_frames", 500) for runs in res.values() for f, _ in runs})
+    lines += ["## VAE check: are the prior goals goals?", "", f"On {' / '.join(map(str, frames))} frames no VAE "
+              "trained on: the aggregate "
               "posterior's spread per latent dim (1 if it matches N(0, I)), how often each moving part shows in real "
               "frames and in decoded prior samples, and how far (median px) its reconstruction sits from it.", ""]
     lines += [line for env_name in env_names for line in vae_check_lines(res, env_name)]
