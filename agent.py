@@ -329,7 +329,7 @@ class HERBuffer:
     def relabel_all(self, encode_fn, chunk=64):
         """Re-encode every stored image: encode_fn(uint8 (N, *image_shape)) -> obs (N, O), used as
         both obs and achieved_goal. Rollout goals are kept. Chunks of 64 frames: on one core the
-        fastest size, ~3x the frames/s of 1024 (whose activations leave the cache)."""
+        fastest size, 2-3x the frames/s of 1024 (run_all.py --bench)."""
         if self.images is None:
             raise ValueError("relabel_all needs a buffer built with image_shape")
         idx = self.frame_index()

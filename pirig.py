@@ -478,7 +478,7 @@ class SkewFitGoals(GoalSpace):
 
     def score_pool(self, pool):
         self.pool = pool  # (P, 84, 84, 3) uint8
-        # in chunks of 32 frames (x K samples): ~1.4x the frames/s of 256 on one core (run_all.py --bench)
+        # in chunks of 32 frames (x K samples): 1.0-1.7x the frames/s of 256 on one core (run_all.py --bench)
         log_p = np.concatenate([vae.skew_log_p(self.model, self.pool[i:i + 32], K=self.cfg.skew_K).numpy()
                                 for i in range(0, len(self.pool), 32)])
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
