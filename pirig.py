@@ -137,14 +137,21 @@ def cached(path, make, load, save):
     it (nothing is made twice, whatever the order in which the runs reach it)."""
     if not path:
         return make()
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(f"{path}.lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+    with locked(path):
         if os.path.exists(path):
             return load(path)
         obj = make()
         save(obj, path)
         return obj
+
+
+@contextlib.contextmanager
+def locked(path):
+    """Hold the lock file path.lock (every process on a file system whose flock it shares waits for it)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(f"{path}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        yield
 
 
 class StageClock:
@@ -328,11 +335,15 @@ class GoalSpace:
 
     @torch.no_grad()
     def encode(self, images, x0=None):
-        """Frames (84, 84, 3) or (B, 84, 84, 3) uint8 -> mu of q(z|x) as float32 numpy (x0: CC-RIG's context)."""
+        """Frames (84, 84, 3) or (B, 84, 84, 3) uint8 -> the agent's latents as float32 numpy (x0: CC-RIG's context)."""
         images = np.asarray(images)
         x = images[None] if images.ndim == 3 else images  # (84, 84, 3) -> (1, 84, 84, 3)
-        z = self.model.encode(x).numpy().astype(np.float32)
+        z = self.latent(x, x0).numpy().astype(np.float32)
         return z[0] if images.ndim == 3 else z
+
+    def latent(self, x, x0):
+        """(B, 84, 84, 3) frames -> (B, D) tensor: mu of q(z|x)."""
+        return self.model.encode(x)
 
     def observe(self, obs, x0):
         """What the agent sees of obs; x0 is the episode's first frame (CC-RIG's context)."""
@@ -429,18 +440,13 @@ class CCRIGGoals(GoalSpace):
         self.contexts = []  # c(x_0) of the episodes so far: the context of HER's "env" goals
         self._x0 = self._c = None  # the last context frame(s) encoded, and c(x_0) of it
 
-    @torch.no_grad()
-    def encode(self, images, x0=None):
-        """[mu_z(x | x_0), c(x_0)] of frames (84, 84, 3) or (B, 84, 84, 3) and their context x0, one frame or one per
-        frame; c(x_0) is computed once per context array (an episode's first frame does not change in it)."""
-        images = np.asarray(images)
-        x = images[None] if images.ndim == 3 else images  # (84, 84, 3) -> (1, 84, 84, 3)
+    def latent(self, x, x0):
+        """[mu_z(x | x_0), c(x_0)] of frames x (B, 84, 84, 3) and their context x0, one frame or one per frame; c(x_0)
+        is computed once per context array (an episode's first frame, the same object at each of its steps)."""
         x0s = x0[None] if x0.ndim == 3 else x0  # one context for every frame, or one each
         if x0 is not self._x0:
             self._x0, self._c = x0, self.model.context_dist(x0s)[0]  # (1 or B, context_dim)
-        mu_z = self.model.encode_z(x, x0s)  # (B, z_dim)
-        z = torch.cat([mu_z, self._c.expand(len(x), -1)], 1).numpy()
-        return z[0] if images.ndim == 3 else z
+        return torch.cat([self.model.encode_z(x, x0s), self._c.expand(len(x), -1)], 1)  # (B, z_dim + context_dim)
 
     @torch.no_grad()
     def episode_goal(self, k, obs):
@@ -651,7 +657,7 @@ def render_compare(judge, env, images, start=None, valid=True):
     states = project(judge["model"].predict(images) if start is None else start)
     d, renders = score(states, np.arange(len(states)))
     step = 2.0 * np.array(list(judge["error"].values()), np.float32)
-    for k in range(judge.get("sweeps", 5)):
+    for k in range(judge.get("sweeps", Config.judge_sweeps)):
         for j, sign in [(j, sg) for j in range(env.state_dim) for sg in (1, -1)]:
             cand = project(states + sign * step[j] * 2.0 ** (1 - k) * np.eye(env.state_dim, dtype=np.float32)[j])
             rows = np.flatnonzero(np.abs(cand - states).max(1) > 1e-7)  # the projection may undo a step
@@ -686,8 +692,7 @@ def train_state_regressor(data, calib, env, cfg, log=print):
     half = len(calib["image"]) // 2  # tau from the first half of the segments, the check on the rest
     err = np.abs(model.eval().predict(calib["image"][:half]) - calib["state"][:half]).mean(0)
     names = envs.SCENE[env.name]["state_names"]
-    judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)}, sweeps=cfg.judge_sweeps,
-                 frames=cfg.judge_frames)
+    judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)}, sweeps=cfg.judge_sweeps)
     judge["tau"] = float(np.quantile(validity_gap(judge, env, calib["image"][:half])[0], 0.95))
     judge.update(real_accept=accept_rate(judge, env, calib["image"][half:]),
                  empty_accept=accept_rate(judge, env, env.render_empty()[None]))

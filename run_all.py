@@ -20,7 +20,6 @@ pirig.train.
 import argparse
 import csv
 import dataclasses
-import fcntl
 import glob
 import json
 import math
@@ -57,8 +56,9 @@ BUDGETS = {
     # a smoke test: every stage once, in minutes, with a smaller validity judge (500 frames, 3 sweeps, 50 goals
     # judged) and VAE check (200 frames), a 30-step KL warm-up and one Skew-Fit retrain (after epoch 2)
     "quick": dict(n_collect=1000, vae_epochs=2, beta_vae_epochs=2, kl_warmup=(10, 20), epochs=3, steps_per_epoch=250,
-                  eval_goals=5, validity_goals=50, check_frames=200, judge_frames=500, judge_calib_frames=1000, judge_sweeps=3,
-                  regressor_epochs=4, skew_retrain_every=2, skew_retrain_steps=20, skew_pool=200, n_candidates=50,
+                  eval_goals=5, validity_goals=50, check_frames=200, judge_frames=500, judge_calib_frames=1000,
+                  judge_sweeps=3, regressor_epochs=4, skew_retrain_every=2, skew_retrain_steps=20, skew_pool=200,
+                  n_candidates=50,
                   td3=dict(start_steps=250, updates_per_step=0.5, batch_size=128)),
     # every comparison at a few hours' scale (3 envs x 5 methods x 3 seeds on 2 workers); the beta-VAE
     # keeps its 48 epochs: at 24 on these 5k pusher frames no reconstruction shows the hand
@@ -151,8 +151,7 @@ def _worker(job):
 def record_prepare(path, clock):
     """Merge a prepare job's stage clock into path: per stage, the clock of the job that made it (the one with the most
     CPU seconds), not that of a shard that waited for it or loaded it."""
-    with open(f"{path}.lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with pirig.locked(path):
         old = read_json(path) if os.path.exists(path) else dict(stages={}, peak_rss_mb=0.0)
         most = lambda v: (v.get("cpu_s", -1.0), v.get("wall_s", -1.0))  # noqa: E731 ("other" has no CPU seconds)
         stages = {k: max(old["stages"].get(k, {}), clock["stages"].get(k, {}), key=most)
