@@ -270,11 +270,14 @@ class HERBuffer:
         self.action, self.goal = (np.zeros((E, H, d), np.float32) for d in (action_dim, goal_dim))
         self.terminated, self.length = np.zeros((E, H), np.float32), np.zeros(E, np.int64)
         self.images = None if image_shape is None else np.zeros((E, H + 1, *image_shape), np.uint8)
+        self.goal_images = None if image_shape is None else np.zeros((E, *image_shape), np.uint8)
+        self.has_goal_image = np.zeros(E, bool)
         self.n_episodes = 0  # episodes ever added; slot of the next one = n_episodes % n_slots
         self._cum = np.zeros(0, np.int64)
 
-    def add_episode(self, obs, achieved_goal, action, goal, terminated=None, images=None):
-        """Store one episode: obs/achieved_goal (T+1, .), action (T, A), goal (G,) or (T, G)."""
+    def add_episode(self, obs, achieved_goal, action, goal, terminated=None, images=None, goal_image=None):
+        """Store one episode: obs/achieved_goal (T+1, .), action (T, A), goal (G,) or (T, G); with images, the
+        goal's own image if it has one (relabel_all re-encodes it)."""
         action, obs, achieved_goal = (np.asarray(v, np.float32) for v in (action, obs, achieved_goal))
         T = action.shape[0]
         if not 1 <= T <= self.horizon or action.shape != (T, self.action_dim):
@@ -294,6 +297,9 @@ class HERBuffer:
             self.terminated[e, :T] = np.asarray(terminated, np.float32).reshape(T)
         if self.images is not None:
             self.images[e, :T + 1] = images
+            self.has_goal_image[e] = goal_image is not None
+            if goal_image is not None:
+                self.goal_images[e] = goal_image
         self.length[e] = T
         self.n_episodes += 1
         self._cum = np.cumsum(self.length)
@@ -312,7 +318,7 @@ class HERBuffer:
         f_roll, f_env, _ = self.fractions
         is_env, is_future = (u >= f_roll) & (u < f_roll + f_env), u >= f_roll + f_env
         if is_env.any():
-            goal[is_env] = self.env_goal_sampler(int(is_env.sum()), rng)
+            goal[is_env] = self.env_goal_sampler(int(is_env.sum()), rng, self.obs[e[is_env], t[is_env]])
         t_future = t + 1 + np.floor(rng.random(batch_size) * (self.length[e] - t)).astype(np.int64)
         goal[is_future] = self.achieved_goal[e[is_future], t_future[is_future]]  # t_future in [t+1, T]
         reward = self.reward_fn(self.achieved_goal[e, t + 1], goal)  # of the relabelled goal at s_{t+1}
@@ -328,11 +334,16 @@ class HERBuffer:
 
     def relabel_all(self, encode_fn, chunk=64):
         """Re-encode every stored image: encode_fn(uint8 (N, *image_shape)) -> obs (N, O), used as
-        both obs and achieved_goal. Rollout goals are kept. Chunks of 64 frames: on one core the
-        fastest size, 2-3x the frames/s of 1024 (run_all.py --bench)."""
+        both obs and achieved_goal, and the rollout goal of every episode stored with its goal image
+        (others keep theirs). Chunks of 64 frames: on one core the fastest size, 2-3x the frames/s of
+        1024 (run_all.py --bench)."""
         if self.images is None:
             raise ValueError("relabel_all needs a buffer built with image_shape")
         idx = self.frame_index()
         for i in range(0, len(idx), chunk):
             e, t = idx[i:i + chunk, 0], idx[i:i + chunk, 1]
             self.obs[e, t] = self.achieved_goal[e, t] = np.asarray(encode_fn(self.images[e, t]), np.float32)
+        slots = np.flatnonzero(self.has_goal_image & (self.length > 0))
+        for i in range(0, len(slots), chunk):
+            e = slots[i:i + chunk]
+            self.goal[e] = np.asarray(encode_fn(self.goal_images[e]), np.float32)[:, None]  # (n, 1, G) -> every t

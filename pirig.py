@@ -11,8 +11,8 @@ how HER's "env" relabel goals are drawn, and the reward.
   pirig    p3-VAE (Eqs. 5-10), goals by Eq. (11) (Sec. 4.4's four steps: `pirig_goal`), reward
            -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
   rig      beta-VAE, goals z_g ~ N(0, I), reward -||z - z_g|| (Nair et al. 2018; Eq. 4).
-  skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -0.25; its
-           exploration goals are such frames (Pong et al. 2020).
+  skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -0.25 (half of each batch from
+           the exploration frames); its exploration goals are such frames (Pong et al. 2020).
   ccrig    context-conditioned VAE, z_g = [z ~ N(0, I), c(x_0)] (Nair et al. 2020).
   oracle   true states; goal and reward -||s - s_g|| on the true goal s_g = [hand, object].
 
@@ -26,9 +26,11 @@ import argparse
 import contextlib
 import dataclasses
 import fcntl
+import hashlib
 import json
 import os
 import resource
+import subprocess
 import time
 
 import numpy as np
@@ -70,6 +72,8 @@ class Config:
     skew_pool: int = arg(1000, "replay frames scored by p^(x) at each Skew-Fit retrain")
     skew_retrain_every: int = arg(3, "epochs between Skew-Fit's online VAE retrains")
     skew_retrain_steps: int = arg(100, "gradient steps of one Skew-Fit retrain")
+    skew_explore_share: float = arg(0.5, "share of each Skew-Fit retrain batch drawn from the exploration frames "
+                                         "(rlkit: 0; with 0 its VAE loses the pusher's hand at the first retrain)")
     eval_goals: int = arg(10, "fixed evaluation goals (the same for every method)")
     eval_seed: int = arg(10_000, "seed of the evaluation goals and resets, separate from training")
     validity_goals: int = arg(1000, "imagined goals judged for the goal validity rate (0: no judge)")
@@ -107,6 +111,28 @@ def seed_everything(seed):
     """The one seeding function: numpy's and torch's global generators."""
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+# --- Plumbing: which code made a run -----------------------------------------------------------
+MODULES = ("pirig.py", "vae.py", "physics.py", "agent.py", "envs.py", "run_all.py")
+
+
+def code_version():
+    """What made a run: "hash", SHA-256 (12 hex digits) of the six modules' bytes; "commit", the git commit of their
+    folder if it is a checkout (else None); "dirty", whether a module differs from that commit."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    digest = hashlib.sha256()
+    for name in MODULES:
+        with open(os.path.join(here, name), "rb") as f:
+            digest.update(f.read())
+    git = lambda *a: subprocess.run(["git", "-C", here, *a], capture_output=True, text=True)  # noqa: E731
+    try:
+        head = git("rev-parse", "HEAD")
+        commit = head.stdout.strip() if head.returncode == 0 else None
+        dirty = bool(commit) and bool(git("status", "--porcelain", "--", *MODULES).stdout.strip())
+    except OSError:  # no git on this machine
+        commit, dirty = None, False
+    return dict(hash=digest.hexdigest()[:12], commit=commit, dirty=dirty)
 
 
 # --- Plumbing: atomic files (an interrupted run never leaves a half-written result) -----------
@@ -241,19 +267,24 @@ def vae_check(space, env, cfg, log=print):
     x0 = (x[vae.prepare_data(frames)["x0_index"]],) if isinstance(space, CCRIGGoals) else ()  # CC-RIG's context
     out = vae.vae_check(model, x, *x0)
     prior = model.sample_prior(*(x0 or (n,)), generator=torch.Generator().manual_seed(cfg.seed))  # CC: [z, c(x_0)]
-    as_u8 = lambda t: (t.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy()  # noqa: E731
-    recon = as_u8(model.decode(model.encode(x, *x0)))
-    masks = [envs.part_masks(env.name, im) for im in (x, recon, as_u8(model.decode(prior)))]
+    recon = as_uint8(model.decode(model.encode(x, *x0)))
+    masks = [envs.part_masks(env.name, im) for im in (x, recon, as_uint8(model.decode(prior)))]
     parts = {}
     for part in envs.PARTS[env.name]:
         (c_real, seen), (c_rec, shown), (_, imagined) = [centroids(m[part]) for m in masks]
         err = np.where(shown[seen], np.linalg.norm(c_real[seen] - c_rec[seen], axis=1), 84.0)
         parts[part] = dict(real=float(seen.mean()), prior=float(imagined.mean()),
                            recon_px=float(np.median(err)) if seen.any() else float("nan"))
-    log(f"VAE check{' ENCODER COLLAPSED' * out['collapsed']} | spread per dim " + " ".join(f"{s:.2f}" for s in
-        out["spread"]) + " | part: real / prior share, recon error (px) | " + " | ".join(
-        f"{p} {c['real']:.2f} / {c['prior']:.2f}, {c['recon_px']:.1f}" for p, c in parts.items()))
+    if log is not None:
+        log(f"VAE check{' ENCODER COLLAPSED' * out['collapsed']} | spread per dim " + " ".join(f"{s:.2f}" for s in
+            out["spread"]) + " | part: real / prior share, recon error (px) | " + " | ".join(
+            f"{p} {c['real']:.2f} / {c['prior']:.2f}, {c['recon_px']:.1f}" for p, c in parts.items()))
     return {**{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in out.items()}, "parts": parts}
+
+
+def as_uint8(images):
+    """Decoded images (B, 3, 84, 84) in [0, 1] -> frames (B, 84, 84, 3) uint8."""
+    return (images.clamp(0, 1).permute(0, 2, 3, 1) * 255 + 0.5).byte().numpy()
 
 
 def centroids(mask):
@@ -331,6 +362,8 @@ class GoalSpace:
 
     def __init__(self, env, model, cfg, rng, generator):
         self.env, self.model, self.cfg, self.rng, self.generator = env, model, cfg, rng, generator
+        self.data = None  # the exploration data (train sets it; Skew-Fit's retrains may mix it in)
+        self.goal_image = None  # the last episode goal's image, if the method has one (Skew-Fit re-encodes it)
         self.obs_dim = self.goal_dim = model.latent_dim if model is not None else None
 
     @torch.no_grad()
@@ -369,12 +402,16 @@ class GoalSpace:
         """The behaviour goal of the epoch's k-th episode, which starts at obs: z_g ~ N(0, I)."""
         return self.model.sample_prior(1, generator=self.generator)[0].numpy()
 
-    def env_goals(self, n, rng):
-        """HER's "env" relabel goals: n draws of the method's goal distribution."""
+    def env_goals(self, n, rng, obs=None):
+        """HER's "env" relabel goals: n draws of the method's goal distribution (obs: the n transitions' own)."""
         return rng.standard_normal((n, self.goal_dim)).astype(np.float32)
 
     def end_epoch(self, epoch, buffer):
         """Called after the epoch's episodes and updates, before its evaluation."""
+
+    def epoch_info(self):
+        """Extra columns of the epoch's progress.csv row (the same keys every epoch)."""
+        return {}
 
     def eval_goals(self, obs, x_goals, x0):
         """The evaluation goals (goal images x_goals (B, 84, 84, 3)) in the agent's goal space, episodes from obs."""
@@ -421,7 +458,7 @@ class PIRIGGoals(GoalSpace):
     def episode_goal(self, k, obs):
         return self.goals[k]
 
-    def env_goals(self, n, rng):
+    def env_goals(self, n, rng, obs=None):
         return super().env_goals(n, rng) if self.pool is None else self.pool[rng.integers(len(self.pool), size=n)]
 
     @torch.no_grad()
@@ -437,7 +474,6 @@ class CCRIGGoals(GoalSpace):
 
     def __init__(self, *args):
         super().__init__(*args)
-        self.contexts = []  # c(x_0) of the episodes so far: the context of HER's "env" goals
         self._x0 = self._c = None  # the last context frame(s) encoded, and c(x_0) of it
 
     def latent(self, x, x0):
@@ -450,14 +486,12 @@ class CCRIGGoals(GoalSpace):
 
     @torch.no_grad()
     def episode_goal(self, k, obs):
-        goal = self.model.sample_prior(obs["image"][None], generator=self.generator)[0].numpy()
-        self.contexts.append(goal[self.model.z_dim:])
-        return goal
+        return self.model.sample_prior(obs["image"][None], generator=self.generator)[0].numpy()
 
-    def env_goals(self, n, rng):
-        # The buffer does not know a transition's episode context: pair the prior z with a past one
+    def env_goals(self, n, rng, obs=None):
+        """[z ~ N(0, I), c(x_0)] with each transition's own context c(x_0), the last context_dim of its observation."""
         return np.concatenate([rng.standard_normal((n, self.model.z_dim)).astype(np.float32),
-                               np.stack(self.contexts)[rng.integers(len(self.contexts), size=n)]], 1)
+                               np.asarray(obs)[:, self.model.z_dim:]], 1)
 
     @torch.no_grad()
     def imagined(self, n, data):
@@ -466,18 +500,20 @@ class CCRIGGoals(GoalSpace):
 
 
 class SkewFitGoals(GoalSpace):
-    """Skew-Fit: score replay frames by p^(x), draw goals and retraining data proportional to p^(x)^alpha, retrain the
-    VAE online, re-encode the replay buffer. Until the first retrain the goals are prior samples, as RIG's."""
+    """Skew-Fit (Pong et al. 2020): score replay frames by p^(x), draw goals and the online VAE's training data
+    proportional to p^(x)^alpha, retrain the VAE, re-encode the replay buffer (its frames and its episodes' goal
+    images, as rlkit's buffer does). Until the first retrain the goals are prior samples, as RIG's."""
 
     images = True
 
     def __init__(self, *args):
         super().__init__(*args)
         self.pool, self.weights = None, None
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-3)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-3)  # one optimiser: its state carries over
+        self.retrain_log = {"ess": float("nan"), **{f"{p}_prior": float("nan") for p in envs.PARTS[self.env.name]}}
 
     def score(self, buffer):
-        """p^(x) of a random subset of the stored frames -> skewed weights over that pool."""
+        """p^(x) of a fresh uniform draw of skew_pool stored frames -> skewed weights over that pool."""
         idx = buffer.frame_index()
         pick = self.rng.choice(len(idx), min(self.cfg.skew_pool, len(idx)), replace=False)
         self.score_pool(buffer.images[idx[pick, 0], idx[pick, 1]])
@@ -490,28 +526,42 @@ class SkewFitGoals(GoalSpace):
         self.weights = skew_weights(log_p, self.cfg.skew_alpha)
 
     def end_epoch(self, epoch, buffer):
-        """Every skew_retrain_every epochs: fit the VAE to frames drawn ~ p^(x)^alpha, then score a fresh pool with the
-        retrained model and refresh the buffer's latents. The training draws use the weights of the last scoring (the
-        first retrain scores first), as rlkit's online VAE trains on the priorities of its last latent refresh."""
+        """Every skew_retrain_every epochs: score a fresh pool of replay frames with the current model, fit the VAE
+        (its beta, its optimiser) to frames drawn ~ p^(x)^alpha, a share skew_explore_share of each batch from the
+        exploration frames it was first fitted on, then score a fresh pool with the retrained model (the goals until
+        the next retrain), re-encode the buffer and run the VAE check (retrain_log, a column of progress.csv)."""
         if epoch % self.cfg.skew_retrain_every:
             return
-        if self.pool is None:
-            self.score(buffer)
+        self.score(buffer)
+        n_explore = int(round(self.cfg.skew_explore_share * self.cfg.vae_batch))
         self.model.train()
         for _ in range(self.cfg.skew_retrain_steps):
-            i = self.rng.choice(len(self.pool), self.cfg.vae_batch, p=self.weights)
-            loss, _ = self.model.loss({"image": torch.as_tensor(self.pool[i])})
+            i = self.rng.choice(len(self.pool), self.cfg.vae_batch - n_explore, p=self.weights)
+            j = self.rng.integers(len(self.data["image"]), size=n_explore)
+            loss, _ = self.model.loss({"image": torch.as_tensor(np.concatenate([self.pool[i],
+                                                                                self.data["image"][j]]))})
             self.opt.zero_grad()
             loss.backward()
             self.opt.step()
         self.model.eval()
-        self.score(buffer)  # weights of the retrained model: goals now, training data next time
+        self.score(buffer)
         buffer.relabel_all(lambda imgs: self.encode(imgs))
+        check = vae_check(self, self.env, self.cfg, log=None)
+        self.retrain_log = {"ess": float(1 / np.sum(self.weights ** 2)),  # effective sample of the pool's weights
+                            **{f"{p}_prior": c["prior"] for p, c in check["parts"].items()}}
 
     def episode_goal(self, k, obs):
+        """A replay frame drawn ~ p^(x)^alpha, encoded (before the first retrain: a prior sample); the goal's image
+        (a prior sample decoded) goes to the buffer with the episode, to be re-encoded after each retrain."""
         if self.pool is None:
-            return super().episode_goal(k, obs)
-        return self.encode(self.pool[self.rng.choice(len(self.pool), p=self.weights)])  # a frame ~ p^(x)^alpha
+            z = super().episode_goal(k, obs)
+            self.goal_image = as_uint8(self.model.decode(torch.as_tensor(z[None])))[0]
+            return z
+        self.goal_image = self.pool[self.rng.choice(len(self.pool), p=self.weights)]
+        return self.encode(self.goal_image)
+
+    def epoch_info(self):
+        return self.retrain_log
 
     @torch.no_grad()
     def imagined(self, n, data):
@@ -543,7 +593,7 @@ class OracleGoals(GoalSpace):
     def episode_goal(self, k, obs):
         return obs["desired_goal"]
 
-    def env_goals(self, n, rng):
+    def env_goals(self, n, rng, obs=None):
         return self.pool[rng.integers(len(self.pool), size=n)]
 
     def observe_batch(self, obs, x0):
@@ -805,7 +855,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
     cfg = cfg or Config()
-    tag, clock = f"{method}/{env_name}/seed{cfg.seed}", StageClock()
+    tag, clock, code = f"{method}/{env_name}/seed{cfg.seed}", StageClock(), code_version()  # the code at its start
     torch.set_num_threads(1)
     seeds = seeds_of(cfg)
     seed_everything(seeds.run)
@@ -826,6 +876,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
 
     # Stage 3: RL in the method's goal space
     space = GOAL_SPACES[method](env, model, cfg, rng, generator)
+    space.data = data
     agent = TD3(space.obs_dim, space.goal_dim, env.action_dim, cfg.td3, seed=seeds.agent)
     buffer = HERBuffer(space.obs_dim, space.goal_dim, env.action_dim, H,
                        min(cfg.td3.capacity, cfg.epochs * cfg.steps_per_epoch + H), space.reward,
@@ -841,9 +892,10 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
         # Stage 4: evaluation on the fixed goals
         with clock("evaluation"):
             metrics, now = evaluate(eval_envs, space, agent, eval_goals, seeds), time.time()
-        history.append(dict(epoch=epoch, env_steps=t_env, **metrics,
+        history.append(dict(epoch=epoch, env_steps=t_env, **metrics, **space.epoch_info(),
                             steps_per_s=round((t_env - steps0) / (now - t_epoch), 1), wall_s=round(now - t_start, 1)))
-        log(epoch_line(tag, history[-1], (now - t_rl) / epoch * (cfg.epochs - epoch), cfg.epochs))
+        log(epoch_line(tag, history[-1], (now - t_rl) / epoch * (cfg.epochs - epoch), cfg.epochs)
+            + "".join(f" | {k} {v:.2f}" for k, v in space.epoch_info().items()))
         if out_dir:
             write_csv_atomic(os.path.join(out_dir, "progress.csv"), history)
 
@@ -853,7 +905,7 @@ def train(env_name, method, cfg=None, out_dir=None, log=print):
             validity = goal_validity_rate(env, space, data, cfg, out_dir, tag, log)
     with clock("vae_check"):
         check = vae_check(space, env, cfg, log=lambda s: log(f"[{tag}] {s}")) if space.latent else None
-    final = dict(env=env_name, method=method, seed=cfg.seed, **(history[-1] if history else {}), **validity,
+    final = dict(env=env_name, method=method, seed=cfg.seed, code=code, **(history[-1] if history else {}), **validity,
                  vae_check=check, vae_final_loss=vae_history[-1].get("loss") if vae_history else None,
                  eval_goals=eval_goals[0].tolist(), config=dataclasses.asdict(cfg))
     if out_dir:
@@ -881,7 +933,7 @@ def rl_epoch(epoch, env, space, agent, buffer, cfg, rng, t_env, owed, clock):
         with clock("env_steps"):
             obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]), render=space.latent)
             o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
-            buffer.add_episode(o, ag, acts, goal, images=imgs)
+            buffer.add_episode(o, ag, acts, goal, images=imgs, goal_image=space.goal_image if space.images else None)
         t_env += len(acts)
         # Eq. (2): the gradient steps owed for this episode's env steps, on HER-relabelled batches
         if t_env >= min(cfg.td3.start_steps, cfg.td3.batch_size):

@@ -1071,7 +1071,7 @@ def _tagged_buffer(fractions, n_episodes=6, T=10, sampler=True):
     env goals = (ENV_TAG, u, 0). Reward = a non-symmetric function of (ag, g), so a reward
     computed from the wrong achieved goal or the rollout goal is detected."""
     reward_fn = lambda ag, g: -(np.abs(ag - g) * np.array([1.0, 3.0, 7.0])).sum(-1) + 0.01 * ag[..., 1]  # noqa: E731
-    env_sampler = (lambda n, rng: np.stack([np.full(n, ENV_TAG), rng.random(n), np.zeros(n)], 1)) if sampler else None
+    env_sampler = (lambda n, rng, obs: np.stack([np.full(n, ENV_TAG), rng.random(n), np.zeros(n)], 1)) if sampler else None
     buf = agent.HERBuffer(3, 3, 2, horizon=T, capacity=T * n_episodes, reward_fn=reward_fn,
                           env_goal_sampler=env_sampler, fractions=fractions)
     for k in range(n_episodes):
@@ -1163,7 +1163,7 @@ def test_td3_her_learns_point_reaching_fast():
     torch.manual_seed(0)  # the networks' initialisation
     td3 = agent.TD3(2, 2, 2, cfg, seed=0)
     buf = agent.HERBuffer(2, 2, 2, env.horizon, 10_000, PointReach.reward,
-                          env_goal_sampler=lambda n, r: r.uniform(-1, 1, (n, 2)).astype(np.float32))
+                          env_goal_sampler=lambda n, r, obs: r.uniform(-1, 1, (n, 2)).astype(np.float32))
     eval_goals = np.random.default_rng(123).uniform(-1, 1, (30, 2)).astype(np.float32)
     d_before = _eval_point(td3, eval_goals, seed=7)
     steps = 0
@@ -1181,6 +1181,21 @@ def test_td3_her_learns_point_reaching_fast():
                 td3.update(buf.sample(cfg.batch_size, rng))
     d_after = _eval_point(td3, eval_goals, seed=7)
     assert d_after * 5 <= d_before, (d_before, d_after)
+
+
+def test_relabel_all_re_encodes_the_frames_and_the_goal_images_it_was_given():
+    enc = lambda imgs: imgs.reshape(len(imgs), -1)[:, :2].astype(np.float32) + 100  # noqa: E731 (a stand-in encoder)
+    buf = agent.HERBuffer(2, 2, 2, horizon=3, capacity=9, reward_fn=lambda ag, g: -np.abs(ag - g).sum(-1),
+                          image_shape=(2, 1, 1))
+    frames = np.arange(8, dtype=np.uint8).reshape(4, 2, 1, 1)
+    for k, goal_image in enumerate([frames[3], None]):
+        buf.add_episode(np.zeros((4, 2)), np.zeros((4, 2)), np.zeros((3, 2)), np.full(2, -5.0 - k),
+                        images=frames + k, goal_image=goal_image)
+    buf.relabel_all(enc)
+    np.testing.assert_array_equal(buf.obs[1, :4], enc(frames + 1))
+    np.testing.assert_array_equal(buf.achieved_goal[0, :4], enc(frames))
+    np.testing.assert_array_equal(buf.goal[0, :3], np.broadcast_to(enc(frames[3:]), (3, 2)))  # from its image
+    np.testing.assert_array_equal(buf.goal[1, :3], np.full((3, 2), -6.0))  # no image: kept
 
 
 # ==============================================================================================
@@ -1222,6 +1237,9 @@ def test_every_method_runs_end_to_end(method, tmp_path, shared_cache):
     with open(tmp_path / "progress.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["epoch"]) for r in rows] == [1, 2]
+    if method == "skewfit":  # the VAE check after each retrain, and the effective sample of the pool's weights
+        assert all(0 <= float(r["hand_prior"]) <= 1 and 1 <= float(r["ess"]) <= 48 for r in rows)
+    assert final["code"]["hash"] == pirig.code_version()["hash"] and len(final["code"]["hash"]) == 12
     for name in ("final.json", "agent.pt"):
         assert os.path.exists(tmp_path / name)
     assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]  # atomic writes leave no temp files
@@ -1400,6 +1418,12 @@ def test_ccrig_encode_with_its_context_computed_once_matches_the_full_encoder(al
         ref = model.encode_dist(x, np.broadcast_to(x0, x.shape).copy())[0].detach().numpy()
         np.testing.assert_allclose(space.encode(x, x0), ref, atol=1e-5)
         np.testing.assert_allclose(space.encode(x[2], x0 if x0.ndim == 3 else x0[2]), ref[2], atol=1e-5)
+
+    # HER's "env" goals: a prior z with the transition's own context c(x_0), never another episode's
+    obs = space.encode(x, x[0])
+    goals = space.env_goals(len(obs), np.random.default_rng(0), obs)
+    np.testing.assert_array_equal(goals[:, model.z_dim:], obs[:, model.z_dim:])
+    assert goals.shape == obs.shape and 0.5 < goals[:, :model.z_dim].std() < 2  # z ~ N(0, I)
 
 
 class ZeroAgent:

@@ -77,8 +77,9 @@ class ConvEncoder(nn.Module):
 
     def __init__(self, in_channels: int = 3, feature_dim: int = 256, keypoints: int = 32, scaled: bool = False):
         super().__init__()
-        # scaled (beta-VAE, CC-VAE): input x 1/std of the mean-subtracted frames, maps x KEYPOINT_TEMP; else the
-        # maps are flat (mu varies ~1e-4 over frames) and any beta, even 0, collapses to the mean frame.
+        # scaled (every VAE here): input x 1/std of the mean-subtracted frames, maps x KEYPOINT_TEMP; else the maps
+        # are flat (mu varies ~1e-4 over frames): any beta, even 0, collapses to the mean frame, and the p3-VAE's
+        # f_I barely reads the reacher's elbow (L_c ~1 against ~0.05 scaled, 5k frames, 6 epochs).
         self.scaled, self.temperature = scaled, (KEYPOINT_TEMP if scaled else 1.0)
         self.register_buffer("input_gain", torch.tensor(1.0))
         C, n = keypoints, 21
@@ -456,7 +457,7 @@ class P3VAE(ImageVAE):
         self.sigma_x, self.alpha, self.lam, self.labelled_share = sigma_x, alpha, lam, labelled_share
         self.w_constraint, self.w_ode, self.w_energy, self.w_next = w_constraint, w_ode, w_energy, w_next
         self.stop_gradient = stop_gradient  # False: the ablation in which U also trains the decoder
-        self.encoder = ConvEncoder(3)
+        self.encoder = ConvEncoder(3, scaled=True)
         # f_I reads only E's soft-argmax key points (with the global features it memorises the labelled
         # frames), by an MLP: joint angles are non-linear (atan2) in them. f_E reads all of E(x) and mu_I.
         self.f_I_body = nn.Sequential(nn.Linear(self.encoder.coord_dim, 128), nn.ELU())
