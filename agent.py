@@ -242,6 +242,11 @@ class TD3:
     def state_dict(self):
         return {**{n: getattr(self, n).state_dict() for n in self.PARTS}, "n_updates": self.n_updates}
 
+    def load_state_dict(self, state):
+        for n in self.PARTS:
+            getattr(self, n).load_state_dict(state[n])
+        self.n_updates = state["n_updates"]
+
 
 # --------------------------------------------------------------------------- HER buffer
 class HERBuffer:

@@ -45,7 +45,7 @@ SCENE = {
         action_dim=2, object_index=(0, 1),  # the object part of the goal vector (here the fingertip itself)
         # Gymnasium Reacher-v5: links of 0.1 m and 0.11 m (to the fingertip), shoulder unlimited, elbow
         # +-3.0 rad. Here 0.12 / 0.10 m (elbow visibly off-centre; the reachable annulus has a hole,
-        # r >= 0.07 m), both limited so joint limits matter (Sec. 4.5: "joint limits, kinematic chains").
+        # r >= 0.07 m), both limited so joint limits matter (Sec. 4.6: "joint limits, kinematic chains").
         link_lengths=(0.12, 0.10), joint_range=((-2.4, 2.4), (-2.5, 2.5)),
         max_joint_step=0.15,  # rad per control step at |a| = 1 (joint target = clip(q + a * step))
         base_xy=(0.0, 0.0), arm_z=0.02, fingertip_radius=0.015, link_radius=0.012,  # arm_z: arm plane height

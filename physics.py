@@ -1,9 +1,9 @@
 """Physics models of PI-RIG's tasks: classical RK4 and one smooth ODE per task.
 
-Implements the physics side of the paper's enhanced p^3-VAE (Sections 4.2, 4.4-4.5): the functional F of Eq. (5) (an RK4
+Implements the physics side of the paper's enhanced p^3-VAE (Sections 4.2, 4.4-4.6): the functional F of Eq. (5) (an RK4
 rollout of the task ODE y' = f(y, a)), the key points the non-trainable physics layer renders, the validity P(z_g) and
-reachability R(z_g | s_t) of Eq. (11) (Sec. 4.4's sampling steps), the physics loss terms of Algorithm 1, line 7
-(constraint violations, ODE consistency, the energy bounds of Sec. 4.3; vae.physics_loss weighs them), and one scripted
+reachability R(z_g | s_t) of Eq. (11) (Sec. 4.5's sampling steps), the physics loss terms of Algorithm 1, line 7
+(constraint violations, ODE consistency, the energy bounds of Sec. 4.4; vae.physics_loss weighs them), and one scripted
 controller per task (R's rollout policy and the exploration expert). Every scene constant is read from `envs.SCENE`.
 Contact and limit switches are sigmoids / softplus of stated sharpness, so every right-hand side is C^1 and the losses
 have gradients through contact onsets and limits.
@@ -104,7 +104,7 @@ def limit_stop(q, v, lo, hi, k):
 
 # ------------------------------------------------------------------ base model
 class TaskModel:
-    """One task's physics (Sec. 4.5): state layout, smooth ODE, key points, violations, P and R. y has `ode_dim`
+    """One task's physics (Sec. 4.6): state layout, smooth ODE, key points, violations, P and R. y has `ode_dim`
     components: the env's state layout first (`y[..., :state_dim]`), internal variables a single frame does not show
     (pickplace: the cube's velocity) after them. z_I holds the state components `z_index` (all of them, except the
     reacher's: its joint angles, the tip following by forward kinematics); to_ode completes a z_I-sized state."""
@@ -136,7 +136,7 @@ class TaskModel:
         return state
 
     def dynamics(self, y, u):
-        """dy/dt = f(y, u) of the subclass docstring (Sec. 4.5 task model), C^1 in y; u in [-1, 1]^A."""
+        """dy/dt = f(y, u) of the subclass docstring (Sec. 4.6 task model), C^1 in y; u in [-1, 1]^A."""
         raise NotImplementedError
 
     def step(self, y, u):
@@ -161,7 +161,7 @@ class TaskModel:
         raise NotImplementedError
 
     def validity(self, y):
-        """P(z_g) of Eq. (11) / Sec. 4.4 step 2: exp(-sum_n w_n v_n(y)), 1 exactly when valid."""
+        """P(z_g) of Eq. (11) / Sec. 4.5 step 2: exp(-sum_n w_n v_n(y)), 1 exactly when valid."""
         v = self.violations(self.to_ode(y))
         return torch.exp(-sum(self.weights[n] * v[n] for n in v))
 
@@ -182,7 +182,7 @@ class TaskModel:
             return self.controller(self.to_ode(y), self.to_ode(g))[0].numpy().astype(np.float64)
 
     def reachability(self, y_goal, y_now, horizon=None):
-        """R(z_g | s_t) of Eq. (11) / Sec. 4.4 step 3, in [0, 1]: the model rolled out from y_now for `horizon` control
+        """R(z_g | s_t) of Eq. (11) / Sec. 4.5 step 3, in [0, 1]: the model rolled out from y_now for `horizon` control
         steps (default: the episode's) under the greedy controller, its final distance d over the goal components scored
         exp(-d^2 / sigma_reach^2); no gradients. y_goal (B, D); y_now (B, D), or (D,) / (1, D) against B goals."""
         horizon = self.horizon if horizon is None else horizon
@@ -563,14 +563,14 @@ def ode_consistency_loss(model, y_t, u_t, y_next, scale=None):
 
 
 def constraint_loss(model, y):
-    """Constraint part of Alg. 1, line 7 (Sec. 4.3 "Physics Integration", Sec. 4.5): mean over the
+    """Constraint part of Alg. 1, line 7 (Sec. 4.4 "Physics Integration", Sec. 4.6): mean over the
     batch of sum_n w_n v_n(y) = -log P(y), P the validity of Eq. (11). Zero on valid states."""
     v = model.violations(model.to_ode(y))
     return sum(model.weights[n] * v[n] for n in v).mean()
 
 
 def energy_loss(model, y_t, y_next):
-    """Energy / smoothness term of Sec. 4.3 ("Conservation Laws") on consecutive states: mean of W_LENGTH (joint speeds
+    """Energy / smoothness term of Sec. 4.4 ("Conservation Laws") on consecutive states: mean of W_LENGTH (joint speeds
     in rad: x the arm's reach) x the task's energy_terms. Momentum is not conserved in these friction-dominated scenes
     (see the energy_terms), so it is not a loss; actuator-bounded displacement is."""
     terms = model.energy_terms(model.to_ode(y_t), model.to_ode(y_next))

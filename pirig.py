@@ -1,14 +1,14 @@
 """PI-RIG and its four baselines end to end: the pipeline of the paper's Fig. 1.
 
 Paper: Nguyen et al., "Physically-Grounded Goal Imagination: Physics-Informed VAE for
-Self-Supervised RL" (PI-RIG), Secs. 4.4 and 5.
+Self-Supervised RL" (PI-RIG), Secs. 4.5 and 5.
 
 Stages (Fig. 1): (1) exploration data (envs.collect) -> (2) the method's VAE (vae.py) -> (3) TD3 + HER in the method's
 goal space with the method's goal sampler (agent.py) -> (4) evaluation on fixed goal images every epoch. What differs
 between the methods lives in one goal-space class each (`GOAL_SPACES`): what the agent observes, how a goal is proposed,
 how HER's "env" relabel goals are drawn, and the reward.
 
-  pirig    p3-VAE (Eqs. 5-10), goals by Eq. (11) (Sec. 4.4's four steps: `pirig_goal`), reward
+  pirig    p3-VAE (Eqs. 5-10), goals by Eq. (11) (Sec. 4.5's four steps: `pirig_goal`), reward
            -||z_I - z_g,I|| (z_E is appearance, not part of a goal).
   rig      beta-VAE, goals z_g ~ N(0, I), reward -||z - z_g|| (Nair et al. 2018; Eq. 4).
   skewfit  beta-VAE retrained online on replay frames drawn ~ p^(x)^alpha, alpha = -0.25 (half of each batch from
@@ -54,17 +54,17 @@ class Config:
     beta_vae_epochs: int = arg(48, "passes of the beta- / CC-VAE (RIG, Skew-Fit, CC-RIG); the pusher's hand shows from ~24")
     kl_warmup: tuple = arg((100, 200), "beta- / CC-VAE KL warm-up: steps at weight 0, then steps ramping it to 1")
     vae_batch: int = arg(64, "VAE minibatch")
-    dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims")
+    dim_E: int = arg(2, "|z_E| of the p3-VAE; every latent method gets |z_I| + |z_E| dims (CC-RIG: z, and c of half)")
     epochs: int = arg(30, "RL epochs (paper: 300); one evaluation per epoch; 0: the VAE and its pictures only")
     steps_per_epoch: int = arg(1000, "env steps per epoch")
     explore_starts: float = arg(0.5, "share of training episodes from env.reset(explore=True)")
-    n_candidates: int = arg(100, "N, candidates from p(z) per PI-RIG goal (Sec. 4.4 step 1)")
+    n_candidates: int = arg(100, "N, candidates from p(z) per PI-RIG goal (Sec. 4.5 step 1)")
     sampler: str = arg("PR", "PI-RIG's candidate weights: 'PR' (Eq. 11), 'P', 'R', 'top1' or 'none' (p(z))")
     horizon: int = arg(0, "control steps of R's RK4 rollout (Eq. 11); 0: the episode length")
     her_env_goals: str = arg("sampler", "PI-RIG's HER 'env' goals: 'sampler' (an Eq. 11 pool) or 'prior' (N(0, I))")
     w_constraint: float = arg(10.0, "p3-VAE physics loss: weight of the constraint term (Alg. 1, l. 7)")
     w_ode: float = arg(10.0, "p3-VAE physics loss: weight of the ODE-consistency term")
-    w_energy: float = arg(10.0, "p3-VAE physics loss: weight of the energy-bound term (Sec. 4.3)")
+    w_energy: float = arg(10.0, "p3-VAE physics loss: weight of the energy-bound term (Sec. 4.4)")
     stop_gradient: bool = arg(True, "U(x) of Eq. (9) leaves the decoder alone (p3-VAE's stop-gradient)")
     rig_labels: bool = arg(False, "RIG's beta-VAE also fits L_c on the labelled frames (labels without physics)")
     skew_alpha: float = arg(-0.25, "alpha of Skew-Fit's weights p^(x)^alpha (its paper: -1)")
@@ -303,7 +303,7 @@ def vae_options(cfg):
 
 # --- Stage 3: goal samplers -------------------------------------------------------------------
 def sir_draw(weights, rng):
-    """Sec. 4.4 step 4 (sampling-importance-resampling): an index drawn with prob. ~ `weights` (uniform if all 0)."""
+    """Sec. 4.5 step 4 (sampling-importance-resampling): an index drawn with prob. ~ `weights` (uniform if all 0)."""
     w = np.asarray(weights, np.float64)
     w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
     total = w.sum()
@@ -332,7 +332,7 @@ SAMPLER_WEIGHTS = {"PR": lambda P, R: P * R, "P": lambda P, R: P, "R": lambda P,
 
 
 def pirig_goal(model, z_now, n_candidates, horizon, rng, generator, weights="PR"):
-    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.4's four steps, one goal per row of z_now; `weights`: step 4's
+    """Eq. (11): z_g ~ p(z) P(z) R(z | s_t) by Sec. 4.5's four steps, one goal per row of z_now; `weights`: step 4's
     (Config.sampler: P * R, or an ablation's). A goal is a physical state: the candidates draw z_I from the prior and
     keep the current frame's appearance z_E (frames' mu_E are far from N(0, I): a prior z_E paints no valid scene)."""
     B = len(z_now)  # (B, D) current latents
@@ -996,35 +996,85 @@ def goal_validity_rate(env, space, data, cfg, out_dir, tag, log):
     return out
 
 
-def rejudge(run_dir, cache_dir, log=print):
-    """A finished run's goal validity again under this code's judge (cached in cache_dir, with the data), from its saved
-    VAE, no RL: updates final.json and the pictures (Skew-Fit's replay pool is not saved: SkewFitGoals.imagined)."""
+def load_run(run_dir, cache_dir=""):
+    """(final, cfg, env, space) of a finished run from its plain files: final.json and vae.pt (a plain state dict,
+    loaded with weights_only=True: loading runs no code)."""
     with open(os.path.join(run_dir, "final.json")) as f:
         final = json.load(f)
     c = {k: v for k, v in final["config"].items() if k in Config.__dataclass_fields__}
     cfg = Config(**{**c, "td3": TD3Config(**c["td3"]), "cache_dir": cache_dir})
     method, env, seeds = final["method"], envs.make(final["env"]), seeds_of(cfg)
+    model = None
+    if method != "oracle":  # (the states only size the label normaliser: its buffers come with the state dict)
+        model = vae.build_vae(method, env.name, env.camera_matrix(), np.zeros((2, env.state_dim)), **vae_options(cfg))
+        model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
+        model.eval()
+    space = GOAL_SPACES[method](env, model, cfg, np.random.default_rng(seeds.run),
+                                torch.Generator().manual_seed(seeds.run))
+    return final, cfg, env, space
+
+
+def rejudge(run_dir, cache_dir, log=print):
+    """A finished run's goal validity again under this code's judge (cached in cache_dir, with the data), from its saved
+    VAE, no RL: updates final.json and the pictures (Skew-Fit's replay pool is not saved: SkewFitGoals.imagined)."""
+    final, cfg, env, space = load_run(run_dir, cache_dir)
     torch.set_num_threads(1)  # as every run: a judge trained on 2 threads differs from one trained on 1
     data = collect_dataset(env, cfg)
-    model = vae.build_vae(method, env.name, env.camera_matrix(), data["state"], **vae_options(cfg))
-    model.load_state_dict(torch.load(os.path.join(run_dir, "vae.pt"), weights_only=True))
-    space = GOAL_SPACES[method](env, model.eval(), cfg, np.random.default_rng(seeds.run),
-                                torch.Generator().manual_seed(seeds.run))
-    final.update(goal_validity_rate(env, space, data, cfg, run_dir, f"{method}/{env.name}/seed{cfg.seed}", log))
+    final.update(goal_validity_rate(env, space, data, cfg, run_dir, f"{final['method']}/{env.name}/seed{cfg.seed}", log))
     write_atomic(os.path.join(run_dir, "final.json"), json.dumps(final, indent=1))
     env.close()
     return final
 
 
+def watch(run_dir, n_goals=3):
+    """RUN_DIR/watch.gif: the trained policy's evaluation episodes on the first n_goals fixed goals (evaluate's resets),
+    each frame beside its goal image with the object's distance from its goal; matplotlib's Pillow writer."""
+    from matplotlib import animation, pyplot as plt
+    final, cfg, env, space = load_run(run_dir)
+    agent = TD3(space.obs_dim, space.goal_dim, env.action_dim, cfg.td3)
+    agent.load_state_dict(torch.load(os.path.join(run_dir, "agent.pt"), weights_only=True))
+    (goals, x_goals), seeds, obj = evaluation_goals(env, cfg), seeds_of(cfg), env.object_index
+    fig, axes = plt.subplots(1, 2, figsize=(4.2, 2.5))
+    shown = [ax.imshow(x_goals[0]) for ax in axes]  # (the agent's frame, its goal)
+    for ax in axes:
+        ax.axis("off")
+    writer, out = animation.PillowWriter(fps=10), os.path.join(run_dir, "watch.gif")
+    with writer.saving(fig, out + ".part.gif", dpi=80):
+        for i in range(min(n_goals, len(goals))):
+            obs, _ = env.reset(seed=seeds.eval_reset + i, goal=goals[i])
+            x0 = obs["image"][None] if space.latent else None  # CC-RIG's context (1, 84, 84, 3)
+            z_g = space.eval_goals([obs], x_goals[i][None], x0)
+            shown[1].set_data(x_goals[i])
+            axes[1].set_title(f"goal {i + 1}", fontsize=8)
+            for t in range(env.max_episode_steps + 1):
+                shown[0].set_data(obs["image"])
+                d = np.linalg.norm(obs["achieved_goal"][obj] - goals[i][obj])
+                axes[0].set_title(f"{final['method']}, {env.name}, step {t}\nobject {d:.3f} m off", fontsize=8)
+                writer.grab_frame()
+                if t == env.max_episode_steps:
+                    break
+                obs, _, terminated, truncated, _ = env.step(agent.act(space.observe_batch([obs], x0), z_g)[0])
+                if terminated:
+                    break
+    plt.close(fig)
+    os.replace(out + ".part.gif", out)
+    env.close()
+    return out
+
+
 # --- The command line (plumbing) ---------------------------------------------------------------
 def main(argv=None):
-    p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1).")
+    p = argparse.ArgumentParser(description="One PI-RIG / baseline run (Fig. 1), or --watch a finished one.")
+    p.add_argument("--watch", metavar="RUN_DIR", help="write RUN_DIR/watch.gif of a finished run's policy and exit")
     p.add_argument("--env", default="pusher", choices=envs.ENVS, help="the environment")
     p.add_argument("--method", default="pirig", choices=METHODS, help="the method")
     p.add_argument("--out", default="", help="run folder for progress.csv, final.json, checkpoints "
                    "(default: results/single/ENV/METHOD/seedN; an existing run there is overwritten)")
     add_config_args(p, Config)
     args = p.parse_args(argv)
+    if args.watch:
+        print(watch(args.watch))
+        return
     out = args.out or os.path.join("results", "single", args.env, args.method, f"seed{args.seed}")
     final = train(args.env, args.method, config_from_args(args, Config), out)
     print(json.dumps({k: v for k, v in final.items() if k not in ("config", "eval_goals")}, indent=1))

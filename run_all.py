@@ -64,8 +64,8 @@ BUDGETS = {
     # every comparison at a few hours' scale (3 envs x 5 methods x 3 seeds on 2 workers); the beta-VAE
     # keeps its 48 epochs: at 24 on these 5k pusher frames no reconstruction shows the hand
     "medium": dict(n_collect=5000, vae_epochs=6, epochs=10),
-    # pirig.Config's defaults, with 80 RL epochs (80k env steps: the Oracle has converged on all
-    # three envs by then) and 8 p3-VAE epochs (the beta-VAE's 48 are its default)
+    # pirig.Config's defaults, with 80 RL epochs (80k env steps: the pusher's Oracle ends its puck within 7 mm) and
+    # 8 p3-VAE epochs (the beta-VAE's 48 are its default)
     "default": dict(epochs=80, vae_epochs=8),
 }
 
@@ -330,7 +330,7 @@ def table1(res, env_name):
             continue
         cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in zip(
             ("vae_distance", "image_distance", "object_distance", "hand_distance", "success", "moved"), (3, 3, 3, 3, 2, 2))]
-        val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f["goal_validity_rate"] for f in finals]), 2)
+        val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f.get("goal_validity_rate") for f in finals]), 2)
         paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
         mixed = " †" * any(code_of(f) != code_versions(res)[1] for f in finals)
         lines.append(f"| {METHOD_LABEL[method]}{mixed} | {len(finals)} | " + " | ".join(cols + [val] + paper) + " |")
@@ -656,9 +656,12 @@ def main(argv=None):
         try:
             pirig.rejudge(os.path.dirname(d), os.path.join(args.out, env_name, "_shared", seed),
                           lambda m: print(m, flush=True))
-        except (OSError, ValueError, KeyError, TypeError, RuntimeError, pickle.UnpicklingError) as e:
+        except pickle.UnpicklingError:
+            print(f"run_all.py: skipping {os.path.dirname(d)}: its vae.pt is not a plain state dict (torch.load with "
+                  "weights_only=True refused it: UnpicklingError); re-run it", flush=True)
+        except (OSError, ValueError, KeyError, TypeError, RuntimeError) as e:  # a truncated file, a missing key
             print(f"run_all.py: skipping {os.path.dirname(d)}: its final.json or vae.pt is not a finished run's "
-                  f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); re-run it", flush=True)
+                  f"({type(e).__name__}: {str(e)[:100]}); re-run it", flush=True)
     if not (args.report_only or args.rejudge):
         runs = shard(plan(args.envs, args.methods, args.seeds), *args.shard)
         print(f"{len(runs)} run(s), budget '{args.budget}', {args.workers} worker(s), results in {args.out}/")

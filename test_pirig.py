@@ -4,6 +4,7 @@ One section per module. Every test compares against an independent reference (a 
 torch.distributions, a finer integration, the simulator's ground truth, hand-computed numbers)
 and fails if what it tests breaks. No GPU and no network are needed.
 """
+import collections
 import csv
 import dataclasses
 import json
@@ -15,6 +16,7 @@ import sys
 import time
 
 import numpy as np
+import PIL.Image
 import pytest
 import torch
 
@@ -813,7 +815,7 @@ def test_rig_labels_add_lambda_times_label_regression_on_labelled_frames(pusher_
 
 
 def test_physics_loss_energy_term_reaches_f_I_theta(pusher_data):
-    """The energy bounds of Sec. 4.3 are part of the physics loss (Alg. 1, l. 7): zero on real
+    """The energy bounds of Sec. 4.4 are part of the physics loss (Alg. 1, l. 7): zero on real
     consecutive states, positive where the readout teleports the hand, and their gradient reaches
     the decoder's f_I^theta; they take no label, so they act on unlabelled frames too."""
     data, cam = pusher_data
@@ -1240,6 +1242,9 @@ def test_every_method_runs_end_to_end(method, tmp_path, shared_cache):
     if method == "skewfit":  # the VAE check after each retrain, and the effective sample of the pool's weights
         assert all(0 <= float(r["hand_prior"]) <= 1 and 1 <= float(r["ess"]) <= 48 for r in rows)
     assert final["code"]["hash"] == pirig.code_version()["hash"] and len(final["code"]["hash"]) == 12
+    if method == "ccrig":  # a GIF of the trained policy (CC-RIG's: it needs the episode's context)
+        with PIL.Image.open(pirig.watch(str(tmp_path), n_goals=1)) as gif:
+            assert 2 <= gif.n_frames <= envs.make("pusher").max_episode_steps + 1 and gif.size[0] > gif.size[1]
     for name in ("final.json", "agent.pt"):
         assert os.path.exists(tmp_path / name)
     assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]  # atomic writes leave no temp files
@@ -1666,13 +1671,38 @@ def test_report_lists_judges_not_moved_reference_and_paired_ablations(tmp_path):
         run("rig", "rig", seed, 0.10 + 0.01 * seed, 0.0, real_accept=0.9 + 0.01 * seed)
         run("pirig", "pirig", seed, 0.03 + 0.001 * seed, 1.0)
         run("pz_goals", "pirig", seed, 0.05 + 0.001 * seed, 1.0)
+    for d in tmp_path.glob("pusher/*/seed*"):  # every run of one code version but PI-RIG's seed 1
+        final = json.loads((d / "final.json").read_text())
+        final["code"] = dict(hash="aaaaaaaaaaaa" if "pirig/seed1" not in str(d) else "bbbbbbbbbbbb", commit=None)
+        (d / "final.json").write_text(json.dumps(final))
+    bad = tmp_path / "pusher" / "rig" / "seed7"  # a run cut off while writing: its final.json truncated
+    bad.mkdir()
+    shutil.copy(tmp_path / "pusher" / "rig" / "seed0" / "progress.csv", bad)
+    (bad / "final.json").write_text('{"env": "pusher", "method": "ri')
     run_all.main(["--report-only", "--out", str(tmp_path)])
     report = (tmp_path / "report.md").read_text()
+    assert "| PI-RIG † | 3 |" in report and "| RIG | 3 |" in report  # the truncated run is not in the table
+    assert "**Runs of 2 code versions are in this folder**" in report and "| bbbbbbbbbbbb | pusher/pirig/seed1 |" in report
     assert "judge of seed 0: accepts 0.90" in report and "judge of seed 2: accepts 0.92" in report
     assert "| *not moved* (object left at its start) | 3 | | | 0.110 ± 0.025 |" in report
     assert "Did not move the object: RIG " in report
     row = next(line for line in report.splitlines() if line.startswith("| pz_goals | 3 |"))
     assert "| 0.051 ± 0.002 | 0.020 ± 0.000 |" in row  # mean, then the paired difference (exactly 0.02)
+
+
+def test_report_and_rejudge_name_and_skip_a_broken_run_without_a_traceback(tmp_path, capsys):
+    d = tmp_path / "pusher" / "rig" / "seed0"
+    d.mkdir(parents=True)
+    rows = [dict(epoch=1, env_steps=100, object_distance=0.1, hand_distance=0.1, vae_distance=1.0, image_distance=1.0,
+                 success=0.0, steps_per_s=1.0, wall_s=1.0)]
+    pirig.write_csv_atomic(str(d / "progress.csv"), rows)
+    (d / "final.json").write_text(json.dumps(dict(rows[-1], env="pusher", method="rig", seed=0,
+                                                  config=dataclasses.asdict(tiny_config()))))
+    torch.save(dict(model=collections.OrderedDict(), hook=PointReach), d / "vae.pt")  # pickles a class: not plain
+    run_all.main(["--rejudge", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert f"skipping {d}" in out and "UnpicklingError" in out and "Traceback" not in out
+    assert "| RIG | 1 |" in (tmp_path / "report.md").read_text()  # the report still has it
 
 
 # ------------------------------------------------------------------ coursework

@@ -46,7 +46,7 @@ LOG_2PI = math.log(2.0 * math.pi)
 # Decoder noise of p(x|z) = N(x; x_hat, SIGMA_X^2 I), x in [0, 1]: a puck moved by one pixel (~30 pixel values changing
 # by ~0.5) costs ~400 nats, far above the few nats the KL charges per latent: small objects stay in the code.
 SIGMA_X = 0.1
-KEYPOINT_TEMP = 20.0  # Soft-argmax temperature of the beta-VAE's / CC-VAE's ConvEncoder (scaled=True), see ConvEncoder
+KEYPOINT_TEMP = 20.0  # Soft-argmax temperature of a scaled ConvEncoder (every VAE's), see ConvEncoder
 # beta of Eqs. (3)-(4), beta-VAE and CC-VAE: a pixel's squared error weighs 1/(2 sigma_x^2 beta) = 5 per KL
 # nat; rlkit's RIG pusher (10/128, Bernoulli over 48x48x3) about 8 per object pixel.
 BETA = 10.0
@@ -548,7 +548,7 @@ def physics_loss(model, z_I, mu_I_t, mu_I_next, action):
       w_constraint * constraint_loss(f_I^theta(z_I)), named violations of the decoded state, z_I ~ q;
     + w_ode * ||f_I^theta(mu_I(x_{t+1})) - RK4(f_I^theta(mu_I(x_t)), a_t)||^2 on real consecutive frames,
       each component over its data std so that puck, hand and joints weigh alike (ode_consistency_loss);
-    + w_energy * energy_loss on the same pairs: Sec. 4.3's conservation-law bounds (the tasks' energy_terms)."""
+    + w_energy * energy_loss on the same pairs: Sec. 4.4's conservation-law bounds (the tasks' energy_terms)."""
     ph, f = model.physics, model.decoder.f_I_theta
     y_t, y_next = f(mu_I_t), f(mu_I_next)
     constraint = physics_module.constraint_loss(ph, f(z_I))
@@ -598,7 +598,8 @@ def p3vae_objective(model, batch):
 def build_vae(method, env_name, camera_matrix, states, dim_E=2, physics_weights=(10.0, 10.0, 10.0),
               stop_gradient=True, rig_labels=False):
     """The image model of a method of pirig.METHODS, each with the p3-VAE's latent size |z_I| + dim_E (4 / 6 / 9 for
-    reacher / pusher / pickplace at dim_E = 2); states (N, S): the labels' normaliser. The ablations (pirig.Config):
+    reacher / pusher / pickplace at dim_E = 2; CC-RIG's z that size, plus a context c of half of it, at least 2:
+    6 / 9 / 13 in all); states (N, S): the labels' normaliser. The ablations (pirig.Config):
     the p3-VAE's (w_constraint, w_ode, w_energy) and stop-gradient; rig_labels: RIG's beta-VAE with L_c."""
     ph = physics_module.PHYSICS[env_name]
     latent_dim = len(ph.z_index) + dim_E
