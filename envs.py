@@ -81,42 +81,45 @@ SCENE = {
         success_threshold=0.05,
     ),
     "pickplace": dict(
+        # The y-z pickup of multiworld's SawyerPickupEnvYZEasy-v0 (rlkit's Skew-Fit pickup experiment): the hand's
+        # x fixed at 0, a 3-D action (dy, dz, grip), the cube on y and z slides, 50-step episodes, 75% of goals held.
         dt=0.04, sim_timestep=0.004, max_episode_steps=50,
-        state_names=("hand_x", "hand_y", "hand_z", "grip", "cube_x", "cube_y", "cube_z"),
-        goal_names=("hand_x", "hand_y", "hand_z", "cube_x", "cube_y", "cube_z"),
-        goal_index=(0, 1, 2, 4, 5, 6), action_dim=4, object_index=(3, 4, 5),  # the cube part of the goal
-        hand_step=0.02,  # as the pusher (multiworld's SawyerXYZEnv default: 0.01 m)
-        # The hand reference point is the centre of the finger pads. Box: multiworld SawyerXYZEnv
-        # hand box (-0.2, 0.55, 0.05)..(0.2, 0.75, 0.3), narrowed in x to fit one oblique view and
-        # lowered so the pads can reach a cube lying on the table (pad bottom 5 mm above it).
-        hand_low=(-0.15, 0.5, 0.03), hand_high=(0.15, 0.7, 0.25),
-        # Inner wall faces: the cube centre stays cube_half inside (a cube squeezed out of a closing
-        # grasp can shoot off). The walls one sees are wall_height high; a cube dropped while the hand
-        # moves can fly over them and fall forever (the floor is a backdrop), so they collide up to a
-        # lid at enclosure_height, in geom group 3, which mujoco.Renderer does not draw.
-        table_low=(-0.25, 0.4), table_high=(0.25, 0.8), wall_height=0.04, enclosure_height=0.4, table_z=0.0,
-        cube_half=0.02,  # multiworld pick-and-place: the object rests at z = 0.02
+        state_names=("hand_y", "hand_z", "grip", "cube_y", "cube_z"),
+        goal_names=("hand_y", "hand_z", "cube_y", "cube_z"),
+        goal_index=(0, 1, 3, 4), action_dim=3, object_index=(2, 3),  # the cube part of the goal
+        hand_step=0.02,  # multiworld YZEasy: action_scale 0.02 m
+        # The hand reference point is the centre of the finger pads. Box: YZEasy's y 0.55-0.65, z 0.05-0.13, but z
+        # from 0.03, so the pads reach a cube lying on the table (pad bottom 5 mm above it).
+        hand_low=(0.55, 0.03), hand_high=(0.65, 0.13),
+        # Table x +-0.10 (the cube and hand stay at x = 0), y 0.45-0.75; inner wall faces keep the cube centre
+        # cube_half inside. The walls one sees are wall_height high; a cube dropped while the hand moves can fly
+        # over them, so they collide up to a lid at enclosure_height, in geom group 3, which the renderer skips.
+        table_low=(-0.1, 0.45), table_high=(0.1, 0.75), wall_height=0.04, enclosure_height=0.4, table_z=0.0,
+        cube_half=0.02,  # multiworld: the object rests at z = 0.02
         cube_mass=0.064,  # 0.04 m cube of density 1000 kg/m^3
         cube_friction=1.0,  # sliding friction coefficient of cube-table and cube-pad contacts
-        # Opening = distance between the finger inner faces (the fingers move symmetrically); its
-        # target = clip(grip + grip_step * a[3], grip_range), so a closed grasp squeezes only while
-        # a[3] < 0 (force = servo stiffness * gap, <= grip_force, the finger force limit in N).
+        # Opening = distance between the finger inner faces (the fingers move symmetrically along x); its
+        # target = clip(grip + grip_step * a[2], grip_range), so a closed grasp squeezes only while
+        # a[2] < 0 (force = servo stiffness * gap, <= grip_force, the finger force limit in N).
         grip_range=(0.0, 0.08), grip_step=0.02, grip_force=10.0,
         pad_half=(0.006, 0.015, 0.025),  # finger pad box half sizes (x: thickness, y, z)
         palm_half=(0.058, 0.018, 0.01),  # palm box, directly above the pads
         # Cube centre z - hand z when grasped: the cube is held 1 cm below the pad centre, so its
         # top stays 1.5 cm below the palm and a cube on the table is grasped at hand_low z.
         grasp_offset=-0.01,
-        # A cube above its resting height is valid only if held: |cube - hand - (0, 0, grasp_offset)|
-        # within hold_tol per axis and |grip - 2 cube_half| <= grip_hold_tol.
-        hold_tol=(0.005, 0.015, 0.015), grip_hold_tol=0.005,
+        # A cube above its resting height is valid only if held: |cube - hand - (0, grasp_offset)| within
+        # hold_tol per axis (y, z) and |grip - 2 cube_half| <= grip_hold_tol.
+        hold_tol=(0.015, 0.015), grip_hold_tol=0.005,
         rest_tol=0.004,  # cube z <= table_z + cube_half + rest_tol counts as resting on the table
         contact_tol=0.002, box_tol=0.001,  # validity (m): soft-contact penetration, overshoot of box / range
-        cube_goal_low=(-0.12, 0.52, 0.02), cube_goal_high=(0.12, 0.68, 0.2),
-        cube_air_z=(0.05, 0.2),  # z range of the cube in in-air goals
-        air_goal_fraction=0.5,  # share of goals with the cube held in the air (multiworld: 0.75)
+        # Goals (YZEasy): cube y 0.55-0.65; held in the hand (z 0.05-0.12, the hand's box allowing) or on the table
+        cube_goal_low=(0.55, 0.05), cube_goal_high=(0.65, 0.12), air_goal_fraction=0.75,
+        # Side camera, 25 deg off the x axis so that the two pads stay apart: the x = 0 plane maps one to one,
+        # ~2 px/cm (the cube 8-9 px); a lift and a slide move the cube along different image axes.
+        cam_pos=(0.445, 0.39, 0.185), cam_target=(0.0, 0.60, 0.10), cam_fovy=40.0,
         gravity=9.81,  # magnitude, along -z
-        hand_mass=0.1, servo_omega=150.0, servo_force=20.0, success_threshold=0.05,
+        # "not moved" is ~0.06 m on these goals: success within 0.02 m (R's sigma = 2x follows it)
+        hand_mass=0.1, servo_omega=150.0, servo_force=20.0, success_threshold=0.02,
     ),
 }
 
@@ -396,6 +399,15 @@ class GoalEnv:
     def goal_of(self, state):
         return np.asarray(state, dtype=np.float32)[..., self._goal_index]
 
+    def hand_object_distance(self, states):
+        """(N, S) states -> (N,) distance (m) from the hand to where it would act on the object (pusher: the puck's
+        centre; pickplace: the cube's grasp pose); NaN for the reacher, whose hand is its object."""
+        return np.full(len(states), np.nan)
+
+    def lifted(self, states):
+        """(N, S) states -> (N,) bool: the object is more than 1 cm above its rest (pickplace; never elsewhere)."""
+        return np.zeros(len(states), bool)
+
 
 def _norm(v):
     """Euclidean norm of a small 1-D vector (np.linalg.norm is slow for 2-3 entries)."""
@@ -569,7 +581,9 @@ class Pusher(GoalEnv):
         return np.array([0.0, 0.5, 0.0, 0.6], dtype=np.float32)  # hand at its box's edge, puck 0.1 m ahead
 
     def _initial_state(self, rng):
-        return (self.nominal_state() + rng.uniform(-0.01, 0.01, 4)).astype(np.float32)
+        state = self.nominal_state() + rng.uniform(-0.01, 0.01, 4)
+        state[:2] = np.clip(state[:2], self.scene["hand_low"], self.scene["hand_high"])  # valid (is_valid): in its box
+        return state.astype(np.float32)
 
     def _servo_limits(self):
         return np.array(self.scene["hand_low"]), np.array(self.scene["hand_high"]), self.scene["hand_step"]
@@ -599,6 +613,10 @@ class Pusher(GoalEnv):
     def sample_goal_state(self, rng):
         return self._sample(rng, "hand_goal", "puck_goal", 0.01)
 
+    def hand_object_distance(self, states):
+        s = np.asarray(states)
+        return np.linalg.norm(s[:, :2] - s[:, 2:4], axis=-1)
+
     def _nearest_valid(self, s):
         sc, box = self.scene, self._puck_box()
         gap = sc["hand_radius"] + sc["puck_radius"] + sc["contact_tol"] / 2
@@ -612,7 +630,7 @@ class Pusher(GoalEnv):
         return np.concatenate([hand, puck], -1)
 
 
-# PickPlace: hand xyz + two-finger gripper and one cube; goal = hand xyz + cube xyz. ---------------
+# PickPlace: hand y-z + two-finger gripper and one cube in the x = 0 plane; goal = hand yz + cube yz. ----------
 class PickPlace(GoalEnv):
     name = "pickplace"
 
@@ -623,7 +641,6 @@ class PickPlace(GoalEnv):
         (px, py, pz), (mx, my, mz) = s["pad_half"], s["palm_half"]
         h, mu, gmax, g = s["cube_half"], s["cube_friction"], s["grip_range"][1], s["gravity"]
         fr, ff, ts = s["servo_force"], s["grip_force"], s["sim_timestep"]
-        cam_pos, cam_target = (0.0, cy - 0.66, 0.54), (0.0, cy + 0.02, 0.14)
         # Contacts: pads and palm (contype 1) touch the cube (conaffinity 3); table and walls
         # (contype 2) touch only the cube (the hand box keeps the pads 5 mm above the table).
         friction = f'condim="3" friction="{mu} 0.005 0.0001"'
@@ -641,14 +658,13 @@ class PickPlace(GoalEnv):
   <default><geom contype="0" conaffinity="0" solref="{2 * ts} 1" solimp="0.95 0.99 0.001"/>
     <joint solreflimit="{2 * ts} 1" solimplimit="0.95 0.99 0.001"/></default>
   <worldbody>
-    <light directional="true" pos="0 0 1" dir="0.2 0.5 -1" diffuse="0.35 0.35 0.35"/>
-    <camera name="cam" pos="{_f(cam_pos)}" xyaxes="{_look_at(cam_pos, cam_target)}" fovy="42"/>
+    <light directional="true" pos="0 0 1" dir="0.5 0.2 -1" diffuse="0.35 0.35 0.35"/>
+    <camera name="cam" pos="{_f(s["cam_pos"])}" xyaxes="{_look_at(s["cam_pos"], s["cam_target"])}" fovy="{s["cam_fovy"]}"/>
     <geom name="floor" type="plane" pos="0 {cy} -0.3" size="20 20 20" rgba="{_FLOOR}"/>
     <geom name="table" type="box" pos="{cx} {cy} -0.05" size="{wx} {wy} 0.05" {fixed} rgba="{_TABLE}"/>
 {walls}
     <body name="hand" gravcomp="1">
-      <joint name="hand_x" type="slide" axis="1 0 0"/><joint name="hand_y" type="slide" axis="0 1 0"/>
-      <joint name="hand_z" type="slide" axis="0 0 1"/>
+      <joint name="hand_y" type="slide" axis="0 1 0"/><joint name="hand_z" type="slide" axis="0 0 1"/>
       <geom name="palm" type="box" pos="0 0 {pz + mz}" {palm} {contact} rgba="{_BLUE}"/>
       <geom type="cylinder" pos="0 0 {pz + 2 * mz + 0.025}" size="0.012 0.025" mass="0" rgba="{_BLUE}"/>
       <body name="finger_l" gravcomp="1">
@@ -661,8 +677,7 @@ class PickPlace(GoalEnv):
       </body>
     </body>
     <body name="cube">
-      <joint name="cube_x" type="slide" axis="1 0 0"/><joint name="cube_y" type="slide" axis="0 1 0"/>
-      <joint name="cube_z" type="slide" axis="0 0 1"/>
+      <joint name="cube_y" type="slide" axis="0 1 0"/><joint name="cube_z" type="slide" axis="0 0 1"/>
       <geom name="cube" type="box" size="{h} {h} {h}" {cube} rgba="{_RED}"/>
     </body>
   </worldbody>
@@ -670,7 +685,6 @@ class PickPlace(GoalEnv):
   <equality><joint joint1="finger_l" joint2="finger_r" polycoef="0 -1 0 0 0" solref="{2 * ts} 1"/></equality>
   <tendon><fixed name="opening"><joint joint="finger_r" coef="1"/><joint joint="finger_l" coef="-1"/></fixed></tendon>
   <actuator>
-    <position name="hand_x" joint="hand_x" kp="1" forcerange="-{fr} {fr}"/>
     <position name="hand_y" joint="hand_y" kp="1" forcerange="-{fr} {fr}"/>
     <position name="hand_z" joint="hand_z" kp="1" forcerange="-{fr} {fr}"/>
     <position name="grip" tendon="opening" kp="1" forcerange="-{ff} {ff}"/>
@@ -678,98 +692,106 @@ class PickPlace(GoalEnv):
 </mujoco>"""
 
     def nominal_state(self):
-        s = self.scene  # multiworld SawyerPickAndPlaceEnv: hand reset (0, 0.6, 0.2), object at (0, 0.6, 0.02)
-        return np.float32([0.0, 0.6, 0.15, s["grip_range"][1], 0.0, 0.6, s["table_z"] + s["cube_half"]])
+        s = self.scene  # multiworld YZEasy: hand reset (0, 0.6, 0.13) above the object at (0, 0.6, 0.02), open
+        return np.float32([0.6, s["hand_high"][1], s["grip_range"][1], 0.6, s["table_z"] + s["cube_half"]])
 
     def _initial_state(self, rng):
-        noise = np.concatenate([rng.uniform(-0.01, 0.01, 3), [0.0], rng.uniform(-0.02, 0.02, 2), [0.0]])
-        return (self.nominal_state() + noise).astype(np.float32)
+        s, noise = self.scene, np.concatenate([rng.uniform(-0.01, 0.01, 2), [0.0], rng.uniform(-0.01, 0.01, 1), [0.0]])
+        state = self.nominal_state() + noise
+        state[:2] = np.clip(state[:2], s["hand_low"], s["hand_high"])  # the reset is valid (is_valid)
+        return state.astype(np.float32)
 
     def _servo_limits(self):
         s = self.scene
         return (np.append(s["hand_low"], s["grip_range"][0]), np.append(s["hand_high"], s["grip_range"][1]),
-                np.array([s["hand_step"]] * 3 + [s["grip_step"]]))
+                np.array([s["hand_step"]] * 2 + [s["grip_step"]]))
 
-    # qpos = hand xyz, finger_l, finger_r, cube xyz; the fingers move symmetrically, so the
+    # qpos = hand yz, finger_l, finger_r, cube yz; the fingers move symmetrically, so the
     # opening is finger_r - finger_l and the inner faces sit at -+grip/2.
     def _coords(self, q):
-        return np.array([q[0], q[1], q[2], q[4] - q[3], q[5], q[6], q[7]])
+        return np.array([q[0], q[1], q[3] - q[2], q[4], q[5]])
 
     def _write_qpos(self, d, state):
-        d.qpos[:] = np.concatenate([state[:3], [-state[3] / 2, state[3] / 2], state[4:]])
+        d.qpos[:] = np.concatenate([state[:2], [-state[2] / 2, state[2] / 2], state[3:]])
 
     def _parts(self, s):
-        """Centres (N, 3) and half sizes of the pads and the palm for states s (N, 7)."""
+        """World centres (N, 3) and half sizes of the pads and the palm for states s (N, 5); x is 0 but the pads'."""
         sc = self.scene
         (px, _, pz), (_, _, mz) = sc["pad_half"], sc["palm_half"]
+        hand = np.concatenate([np.zeros((len(s), 1)), s[:, :2]], -1)
         off = np.zeros((len(s), 3))
-        off[:, 0] = s[:, 3] / 2 + px
-        palm = s[:, :3] + np.array([0.0, 0.0, pz + mz])
-        return {"pad_l": (s[:, :3] - off, sc["pad_half"]), "pad_r": (s[:, :3] + off, sc["pad_half"]),
-                "palm": (palm, sc["palm_half"])}
+        off[:, 0] = s[:, 2] / 2 + px
+        return {"pad_l": (hand - off, sc["pad_half"]), "pad_r": (hand + off, sc["pad_half"]),
+                "palm": (hand + np.array([0.0, 0.0, pz + mz]), sc["palm_half"])}
 
     def _violations(self, s):
         sc, tol = self.scene, self.scene["contact_tol"]
-        h, hand, grip, cube = sc["cube_half"], s[:, :3], s[:, 3], s[:, 4:7]
+        h, hand, grip, cube = sc["cube_half"], s[:, :2], s[:, 2], s[:, 3:5]
         # grip_range allows contact_tol: a cube can press the pads against their (soft) joint limits
         v = {"hand_box": _box_excess(hand, sc["hand_low"], sc["hand_high"], sc["box_tol"]),
              "grip_range": _box_excess(grip[:, None], *np.array(sc["grip_range"])[:, None], tol),
-             "cube_off_table": _box_excess(cube[:, :2], np.add(sc["table_low"], h),
-                                           np.subtract(sc["table_high"], h), tol),
-             "cube_below_table": np.maximum(0.0, sc["table_z"] + h - cube[:, 2] - tol)}
+             "cube_off_table": _box_excess(cube[:, :1], sc["table_low"][1] + h, sc["table_high"][1] - h, tol),
+             "cube_below_table": np.maximum(0.0, sc["table_z"] + h - cube[:, 1] - tol)}
+        cube3 = np.concatenate([np.zeros((len(s), 1)), cube], -1)
         for part, (c, half) in self._parts(s).items():
-            v[f"{part}_cube_overlap"] = _box_overlap(c, half, cube, (h, h, h), tol)
+            v[f"{part}_cube_overlap"] = _box_overlap(c, half, cube3, (h, h, h), tol)
         # Above its resting height the cube must be held: centred between closed pads.
-        rel = cube - hand - np.array([0.0, 0.0, sc["grasp_offset"]])
+        rel = cube - hand - np.array([0.0, sc["grasp_offset"]])
         hold_err = np.sqrt(np.sum(np.maximum(0.0, np.abs(rel) - sc["hold_tol"]) ** 2, -1)
                            + np.maximum(0.0, np.abs(grip - 2 * h) - sc["grip_hold_tol"]) ** 2)
-        lifted = cube[:, 2] - cube_rest_z(sc)
+        lifted = cube[:, 1] - cube_rest_z(sc)
         v["cube_unsupported"] = np.where(lifted > 0, np.minimum(np.maximum(lifted, 0.0), hold_err), 0.0)
         return v
 
     def _held(self, rng):
-        """A state with the cube held in the closed gripper at a random pose."""
-        s, air_z = self.scene, self.scene["cube_air_z"]
-        cube = np.append(rng.uniform(s["cube_goal_low"][:2], s["cube_goal_high"][:2]), rng.uniform(*air_z))
-        hand = cube - np.array([0.0, 0.0, s["grasp_offset"]])
-        return np.concatenate([hand, [2 * s["cube_half"]], cube]).astype(np.float32)
+        """A state with the cube held in the closed gripper at a random pose of the goals' range."""
+        s = self.scene
+        cube = rng.uniform(s["cube_goal_low"], s["cube_goal_high"])
+        return np.concatenate([cube - np.array([0.0, s["grasp_offset"]]), [2 * s["cube_half"]], cube]).astype(np.float32)
 
     def _on_table(self, rng, cube_low, cube_high, grip=None):
         s = self.scene
         while True:
-            cube = np.append(rng.uniform(cube_low, cube_high), s["table_z"] + s["cube_half"])
+            cube = np.array([rng.uniform(cube_low, cube_high), s["table_z"] + s["cube_half"]])
             g = rng.uniform(*s["grip_range"]) if grip is None else grip
             state = np.concatenate([rng.uniform(s["hand_low"], s["hand_high"]), [g], cube]).astype(np.float32)
             if self.is_valid(state):
                 return state
 
     def sample_state(self, rng):
-        lo, hi = np.subtract(self.scene["hand_low"][:2], 0.03), np.add(self.scene["hand_high"][:2], 0.03)
+        lo, hi = self.scene["hand_low"][0] - 0.03, self.scene["hand_high"][0] + 0.03
         return self._held(rng) if rng.random() < 0.3 else self._on_table(rng, lo, hi)
 
     def sample_goal_state(self, rng):
         s = self.scene
         if rng.random() < s["air_goal_fraction"]:
             return self._held(rng)
-        return self._on_table(rng, s["cube_goal_low"][:2], s["cube_goal_high"][:2], grip=s["grip_range"][1])
+        return self._on_table(rng, s["cube_goal_low"][0], s["cube_goal_high"][0], grip=s["grip_range"][1])
 
     def _nearest_valid(self, s):
         sc, h = self.scene, self.scene["cube_half"]
-        hand, grip = np.clip(s[:, :3], sc["hand_low"], sc["hand_high"]), np.clip(s[:, 3:4], *sc["grip_range"])
-        cube_xy = np.clip(s[:, 4:6], np.add(sc["table_low"], h), np.subtract(sc["table_high"], h))
-        resting = np.concatenate([hand, grip, cube_xy, np.full_like(grip, sc["table_z"] + h)], -1)
-        held = np.concatenate([hand, np.full_like(grip, 2 * h), hand + (0.0, 0.0, sc["grasp_offset"])], -1)
+        hand, grip = np.clip(s[:, :2], sc["hand_low"], sc["hand_high"]), np.clip(s[:, 2:3], *sc["grip_range"])
+        cube_y = np.clip(s[:, 3:4], sc["table_low"][1] + h, sc["table_high"][1] - h)
+        resting = np.concatenate([hand, grip, cube_y, np.full_like(grip, sc["table_z"] + h)], -1)
+        held = np.concatenate([hand, np.full_like(grip, 2 * h), hand + (0.0, sc["grasp_offset"])], -1)
         near_held = np.sum((held - s) ** 2, -1) < np.sum((resting - s) ** 2, -1)
         out = np.where(near_held[:, None], held, resting)
-        # A resting cube under the pads: lift the open hand above it (straight up, at its xy)
+        # A resting cube under the pads: lift the open hand above it (straight up)
         blocked, clear = ~self.is_valid(out) & ~near_held, sc["table_z"] + 2 * h + sc["pad_half"][2] + 0.005
-        out[blocked, 2], out[blocked, 3] = np.maximum(out[blocked, 2], clear), sc["grip_range"][1]
+        out[blocked, 1], out[blocked, 2] = np.maximum(out[blocked, 1], clear), sc["grip_range"][1]
         return out
+
+    def hand_object_distance(self, states):
+        s = np.asarray(states)
+        return np.linalg.norm(s[:, :2] - s[:, 3:5] + np.array([0.0, self.scene["grasp_offset"]]), axis=-1)
+
+    def lifted(self, states):
+        return np.asarray(states)[:, 4] > cube_rest_z(self.scene) + 0.01
 
     def _goal_to_state(self, goal):
         s = self.scene
-        grip = 2 * s["cube_half"] if goal[5] > cube_rest_z(s) else s["grip_range"][1]  # lifted: held
-        return np.concatenate([goal[:3], [grip], goal[3:]])
+        grip = 2 * s["cube_half"] if goal[3] > cube_rest_z(s) else s["grip_range"][1]  # lifted: held
+        return np.concatenate([goal[:2], [grip], goal[2:]])
 
 
 _CLASSES = {"reacher": Reacher, "pusher": Pusher, "pickplace": PickPlace}
@@ -792,10 +814,10 @@ def _exploration_start(env, rng):
         near = np.concatenate([hand, state[2:4]]).astype(np.float32)
         state = near if env.is_valid(near) else state
     elif env.name == "pickplace" and rng.random() < 0.5 and env.is_valid(state):
-        cube = state[4:7]
-        if cube[2] <= cube_rest_z(s):  # open hand just above the cube
-            jitter = np.append(rng.normal(0, 0.01, 2), rng.uniform(0, 0.06))
-            hand = cube - np.array([0.0, 0.0, s["grasp_offset"]]) + jitter
+        cube = state[3:5]
+        if cube[1] <= cube_rest_z(s):  # open hand just above the cube
+            jitter = np.array([rng.normal(0, 0.01), rng.uniform(0, 0.06)])
+            hand = cube - np.array([0.0, s["grasp_offset"]]) + jitter
             near = np.concatenate([np.clip(hand, s["hand_low"], s["hand_high"]), [s["grip_range"][1]], cube])
             state = near.astype(np.float32) if env.is_valid(near) else state
     return state
@@ -830,7 +852,7 @@ def collect(env, n, rng, expert, reset_every=100, log=print):
                     flip = int(rng.integers(2, 8))  # open (or close) for a few steps
                 if flip > 0:
                     flip -= 1
-                    a[3] = -np.sign(a[3]) if a[3] != 0 else 1.0
+                    a[2] = -np.sign(a[2]) if a[2] != 0 else 1.0  # the grip
             a = np.clip(a, -1, 1)
         env._advance(a)
         nxt = (env.render(), env.get_state(), env.state_velocity())

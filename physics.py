@@ -372,32 +372,34 @@ K_TABLE = 1.0e4  # 1/s^2: table contact stiffness per unit mass (rest sag g / K_
 D_TABLE = 200.0  # 1/s: table contact damping per unit mass (critical: 2 sqrt(K_TABLE))
 K_HOLD = 100.0  # 1/s: a held cube's internal velocity relaxes to the hand's at this rate
 FRICTION_EPS = 0.05  # m/s: Coulomb friction is smoothed below this sliding speed (at N = m g)
-# Squeeze gate sigmoid(K_SQUEEZE (-a[3] - A_SQUEEZE)): in the env, a held cube stays put
-# for a[3] <= -0.1 and slides out for a[3] >= -0.05 (squeeze force ~ servo stiffness * a[3]).
+# Squeeze gate sigmoid(K_SQUEEZE (-a[2] - A_SQUEEZE)): in the env, a held cube stays put
+# for a[2] <= -0.1 and slides out for a[2] >= -0.05 (squeeze force ~ servo stiffness * a[2]).
 K_SQUEEZE, A_SQUEEZE = 60.0, 0.075
 GRASP_OVERLAP = 0.005  # m: a pad face must overlap the cube face by this much (in y and z) to hold it
 
 
 class PickPlaceModel(TaskModel):
-    """Hand xyz + two-finger gripper + cube. y = (hand xyz, grip, cube xyz, cube velocity xyz).
+    """Hand y-z + two-finger gripper (opening along x) + cube, all in the x = 0 plane (envs.SCENE["pickplace"]).
+    y = (hand yz, grip, cube yz, cube velocity yz).
 
-    hand' = limit_stop(hand, a[:3] hand_step / dt, hand box);
-    grip' = limit_stop(grip, a[3] grip_step / dt, [lo_eff, hi]), lo_eff rising to the cube width
-    2 h when the cube lies between the pads (the pads stop on it; a[3] < 0 closes, as in the env);
-    held = between * closed * squeeze: smooth indicators that the cube overlaps the pads in y and z
-    with its centre inside the opening, that grip <= 2 h + grip_hold_tol, and that a[3] < -0.075
-    (the env's pads squeeze only while commanded to close; slip at weak squeezes is not modelled);
-    cube' = held hand' + (1 - held) (v + pad_push) (pad_push: quasi-static shove by a pad, xy);
-    v' = held K_HOLD (hand' - v) + (1 - held) (-g e_z + N e_z - mu N v / |v|_eps - D_TABLE sigma(K pen) v_z e_z), with
-    the table's normal force per unit mass N = K_TABLE sp(pen), pen = table_z + h - cube_z: gravity, a stiff critically
-    damped table contact and Coulomb friction (cube_friction), smoothed at |v| ~ FRICTION_EPS N / g. The table is
-    unbounded in xy (the hand box keeps the cube well inside the real one)."""
+    hand' = limit_stop(hand, a[:2] hand_step / dt, hand box), its z low raised to the cube's top + pad height when
+    the closed pads are over the cube (on_top: they stand on it);
+    grip' = limit_stop(grip, a[2] grip_step / dt, [lo_eff, hi]), lo_eff rising to the cube width
+    2 h when the cube lies between the pads (the pads stop on it; a[2] < 0 closes, as in the env);
+    held = between * closed * squeeze: smooth indicators that the cube overlaps the pads in y and z,
+    that grip <= 2 h + grip_hold_tol, and that a[2] < -0.075 (the env's pads squeeze only while
+    commanded to close; slip at weak squeezes is not modelled);
+    cube' = held hand' + (1 - held) (v + pad_push) (pad_push: quasi-static shove by a pad, along y);
+    v' = held K_HOLD (hand' - v) + (1 - held) (-g e_z + N e_z - mu N v_y / |v_y|_eps e_y - D_TABLE sigma(K pen) v_z e_z),
+    with the table's normal force per unit mass N = K_TABLE sp(pen), pen = table_z + h - cube_z: gravity, a stiff
+    critically damped table contact and Coulomb friction (cube_friction), smoothed at |v| ~ FRICTION_EPS N / g. The
+    table is unbounded in y (the hand box keeps the cube well inside the real one)."""
 
     name, keypoint_names = "pickplace", ("hand", "cube", "pad_l", "pad_r")
 
     def __init__(self):
         super().__init__()
-        self.ode_dim = self.state_dim + 3
+        self.ode_dim = self.state_dim + 2
         names = ["hand_box", "grip_range", "cube_off_table", "cube_below_table",
                  "pad_l_cube_overlap", "pad_r_cube_overlap", "palm_cube_overlap", "cube_unsupported"]
         self.weights = {n: W_LENGTH for n in names}
@@ -406,146 +408,159 @@ class PickPlaceModel(TaskModel):
         """Append the cube's velocity (from `velocity` = d(state)/dt, else 0: at rest)."""
         if state.shape[-1] == self.ode_dim:
             return state
-        return torch.cat([state, velocity[:, 4:7] if velocity is not None else torch.zeros_like(state[:, :3])], -1)
+        return torch.cat([state, velocity[:, 3:5] if velocity is not None else torch.zeros_like(state[:, :2])], -1)
 
     def cube_rel(self, y):
-        """(B, 3) cube centre minus its grasped position hand + (0, 0, grasp_offset)."""
-        return y[:, 4:7] - y[:, :3] - y.new_tensor([0.0, 0.0, self.scene["grasp_offset"]])
+        """(B, 2) cube centre minus its grasped position hand + (0, grasp_offset), in (y, z)."""
+        return y[:, 3:5] - y[:, :2] - y.new_tensor([0.0, self.scene["grasp_offset"]])
 
     def grasp(self, y):
         """Smooth indicators (B,) of the cube lying between the pads and of a closed grasp (held
-        if the action squeezes), and rel = cube - hand - grasp offset (B, 3)."""
+        if the action squeezes), and rel = cube - hand - grasp offset (B, 2)."""
         s = self.scene
         h, (_, py, pz) = s["cube_half"], s["pad_half"]
         rel = self.cube_rel(y)
         a = smooth_abs(rel)
-        between = (torch.sigmoid(K_CONTACT * (y[:, 3] / 2 - a[:, 0]))  # centre inside the opening
-                   * torch.sigmoid(K_CONTACT * (py + h - GRASP_OVERLAP - a[:, 1]))  # pad faces overlap it
-                   * torch.sigmoid(K_CONTACT * (pz + h - GRASP_OVERLAP - a[:, 2])))
-        closed = torch.sigmoid(K_CONTACT * (2 * h + s["grip_hold_tol"] - y[:, 3]))
+        between = (torch.sigmoid(K_CONTACT * (py + h - GRASP_OVERLAP - a[:, 0]))  # pad faces overlap it in y
+                   * torch.sigmoid(K_CONTACT * (pz + h - GRASP_OVERLAP - a[:, 1])))  # ... and in z
+        closed = torch.sigmoid(K_CONTACT * (2 * h + s["grip_hold_tol"] - y[:, 2]))
         return between, between * closed, rel
 
     def dynamics(self, y, u):
         s = self.scene
         h, g, mu = s["cube_half"], s["gravity"], s["cube_friction"]
-        hand, grip, cube, vel = y[:, :3], y[:, 3], y[:, 4:7], y[:, 7:10]
+        hand, grip, cube, vel = y[:, :2], y[:, 2], y[:, 3:5], y[:, 5:7]
         between, grasped, rel = self.grasp(y)
-        # The pads squeeze (and friction holds the cube) only while a[3] commands closing (env).
-        held = grasped * torch.sigmoid(K_SQUEEZE * (-u[:, 3] - A_SQUEEZE))
-        hand_dot = limit_stop(hand, u[:, :3] * (s["hand_step"] / self.dt), *self.hand_box(y), K_LIMIT)
+        # The pads squeeze (and friction holds the cube) only while a[2] commands closing (env).
+        held = grasped * torch.sigmoid(K_SQUEEZE * (-u[:, 2] - A_SQUEEZE))
+        low, high = self.hand_box(y)
+        low = torch.stack([low[0].expand_as(grip), low[1] + self.on_top(y) * (self.top_z(y) - low[1])], -1)
+        hand_dot = limit_stop(hand, u[:, :2] * (s["hand_step"] / self.dt), low, high, K_LIMIT)
         lo, hi = s["grip_range"]
         lo_eff = lo + between * (2 * h - lo)
-        grip_dot = limit_stop(grip, u[:, 3] * (s["grip_step"] / self.dt), lo_eff, hi, K_LIMIT)
-        # Free cube: gravity, table normal force N (per unit mass), table damping, Coulomb friction.
-        pen = s["table_z"] + h - cube[:, 2]
+        grip_dot = limit_stop(grip, u[:, 2] * (s["grip_step"] / self.dt), lo_eff, hi, K_LIMIT)
+        # Free cube: gravity, table normal force N (per unit mass), table damping, Coulomb friction along y.
+        pen = s["table_z"] + h - cube[:, 1]
         normal = K_TABLE * softplus(pen, K_CONTACT)  # (B,) ~ g when resting
-        vxy = vel[:, :2]
         # Coulomb friction -mu N v / |v|, smoothed below |v| ~ FRICTION_EPS N / g: the slope at rest
         # stays mu g / FRICTION_EPS (RK4-stable) however hard the table pushes.
-        eps2 = (FRICTION_EPS * normal[:, None] / g) ** 2
-        friction = -mu * normal[:, None] * vxy / torch.sqrt((vxy * vxy).sum(-1, keepdim=True) + eps2 + 1e-12)
-        acc_z = -g + normal - torch.sigmoid(K_CONTACT * pen) * D_TABLE * vel[:, 2]
-        free_acc = torch.cat([friction, acc_z[:, None]], -1)  # (B, 3)
-        push = torch.cat([self.pad_push(y, hand_dot, grip_dot), torch.zeros_like(grip[:, None])], -1)
+        eps2 = (FRICTION_EPS * normal / g) ** 2
+        friction = -mu * normal * vel[:, 0] / torch.sqrt(vel[:, 0] ** 2 + eps2 + 1e-12)
+        acc_z = -g + normal - torch.sigmoid(K_CONTACT * pen) * D_TABLE * vel[:, 1]
+        free_acc = torch.stack([friction, acc_z], -1)  # (B, 2)
+        push = torch.stack([self.pad_push(y, hand_dot), torch.zeros_like(grip)], -1)
         cube_dot = held[:, None] * hand_dot + (1 - held)[:, None] * (vel + push)
         vel_dot = held[:, None] * K_HOLD * (hand_dot - vel) + (1 - held)[:, None] * free_acc
-        return torch.cat([hand_dot, grip_dot[:, None], cube_dot, vel_dot], -1)  # (B, 10)
+        return torch.cat([hand_dot, grip_dot[:, None], cube_dot, vel_dot], -1)  # (B, 7)
 
-    def pad_push(self, y, hand_dot, grip_dot):
-        """(B, 2) horizontal cube velocity from the pads pushing it (quasi-static). For each pad: per-axis box overlaps
-        o (pad vs cube); contact gate prod_a sigmoid(K o_a); the push acts along the horizontal axis of least overlap
-        (soft choice sigmoid(K (o_y - o_x))) with speed sp(pad velocity toward the cube) + K_PEN hinge(o). A closing pad
-        thus centres an off-centre cube in the opening, and a pad moving sideways into the cube shoves it."""
+    def top_z(self, y):
+        """(B,) hand z at which the pads' bottom rests on the cube's top."""
+        return y[:, 4] + self.scene["cube_half"] + self.scene["pad_half"][2]
+
+    def on_top(self, y):
+        """(B,) smooth indicator that the pads are over the cube, closed narrower than it (they overlap it in x and y):
+        the hand cannot descend below top_z (a stop, like the box's)."""
+        s = self.scene
+        h, (_, py, _) = s["cube_half"], s["pad_half"]
+        return (torch.sigmoid(K_CONTACT * (2 * h - y[:, 2])) * torch.sigmoid(K_CONTACT * (py + h - (y[:, 3] - y[:, 0]).abs()))
+                * torch.sigmoid(K_CONTACT * (y[:, 1] - self.top_z(y) + 0.005)))
+
+    def pad_push(self, y, hand_dot):
+        """(B,) cube velocity along y from the pads pushing it (quasi-static). For each pad: per-axis box overlaps o
+        (pad vs cube, x y z); contact gate prod_a sigmoid(K o_a); a pad that overlaps the cube less in y than in x came
+        at it from the side and shoves it along y (weight sigmoid(K (o_x - o_y))) with speed sp(pad velocity toward
+        the cube) + K_PEN hinge(o_y); one that overlaps it less in x is closing on it (the grip stops: lo_eff)."""
         h, px = self.scene["cube_half"], self.scene["pad_half"][0]
         half = self.c("pad_half", y) + h  # (3,) overlap threshold per axis
-        v = torch.zeros_like(y[:, 4:6])
-        for sign in (-1.0, 1.0):  # pad_l at hand - (grip/2 + px) x, pad_r at hand + (grip/2 + px) x
-            centre_x = y[:, 0] + sign * (y[:, 3] / 2 + px)
-            d = torch.stack([y[:, 4] - centre_x, y[:, 5] - y[:, 1], y[:, 6] - y[:, 2]], -1)  # cube - pad
+        v = torch.zeros_like(y[:, 3])
+        for sign in (-1.0, 1.0):  # pad_l at x = -(grip/2 + px), pad_r at +(grip/2 + px); the cube at x = 0
+            d = torch.stack([-sign * (y[:, 2] / 2 + px), y[:, 3] - y[:, 0], y[:, 4] - y[:, 1]], -1)  # cube - pad
             o = half - smooth_abs(d)  # (B, 3) overlaps
             gate = torch.sigmoid(K_CONTACT * o).prod(-1)
-            w_x = torch.sigmoid(K_CONTACT * (o[:, 1] - o[:, 0]))
-            pad_v = torch.stack([hand_dot[:, 0] + sign * grip_dot / 2, hand_dot[:, 1]], -1)  # (B, 2)
-            n = torch.tanh(d[:, :2] / 1e-3)  # outward direction per axis
-            speed = softplus(n * pad_v, BETA_V) + K_PEN * smooth_hinge(o[:, :2])
-            v = v + gate[:, None] * torch.stack([w_x, 1 - w_x], -1) * n * speed
+            w_y = torch.sigmoid(K_CONTACT * (o[:, 0] - o[:, 1]))
+            n = torch.tanh(d[:, 1] / 1e-3)  # outward direction along y
+            speed = softplus(n * hand_dot[:, 0], BETA_V) + K_PEN * smooth_hinge(o[:, 1])
+            v = v + gate * w_y * n * speed
         return v
 
     def parts(self, y):
-        """Centres (B, 3) and half sizes (3,) of pad_l, pad_r and palm (env PickPlace._parts)."""
+        """World centres (B, 3) and half sizes (3,) of pad_l, pad_r and palm (env PickPlace._parts)."""
         (px, _, pz), (_, _, mz) = self.scene["pad_half"], self.scene["palm_half"]
-        zeros, pad = torch.zeros_like(y[:, 3]), self.c("pad_half", y)
-        off = torch.stack([y[:, 3] / 2 + px, zeros, zeros], -1)
-        palm = y[:, :3] + torch.stack([zeros, zeros, zeros + pz + mz], -1)
-        return {"pad_l": (y[:, :3] - off, pad), "pad_r": (y[:, :3] + off, pad), "palm": (palm, self.c("palm_half", y))}
+        zeros, pad = torch.zeros_like(y[:, 2]), self.c("pad_half", y)
+        hand = torch.stack([zeros, y[:, 0], y[:, 1]], -1)
+        off = torch.stack([y[:, 2] / 2 + px, zeros, zeros], -1)
+        palm = hand + torch.stack([zeros, zeros, zeros + pz + mz], -1)
+        return {"pad_l": (hand - off, pad), "pad_r": (hand + off, pad), "palm": (palm, self.c("palm_half", y))}
 
     def forward_kinematics(self, y):
-        p = self.parts(y)
-        return torch.stack([y[:, :3], y[:, 4:7], p["pad_l"][0], p["pad_r"][0]], 1)  # (B, 4, 3)
+        p, zeros = self.parts(y), torch.zeros_like(y[:, :1])
+        hand, cube = torch.cat([zeros, y[:, :2]], -1), torch.cat([zeros, y[:, 3:5]], -1)
+        return torch.stack([hand, cube, p["pad_l"][0], p["pad_r"][0]], 1)  # (B, 4, 3) world points
 
     def violations(self, y):
         s, tol = self.scene, self.scene["contact_tol"]
-        h, hand, grip, cube = s["cube_half"], y[:, :3], y[:, 3], y[:, 4:7]
+        h, hand, grip, cube = s["cube_half"], y[:, :2], y[:, 2], y[:, 3:5]
         lo, hi = s["grip_range"]
         v = {"hand_box": smooth_hinge(box_excess(hand, *self.hand_box(y)) - s["box_tol"]),
              "grip_range": smooth_hinge(torch.maximum(lo - grip, grip - hi) - tol),  # pads pressed on a cube
-             "cube_off_table": smooth_hinge(box_excess(cube[:, :2], self.c("table_low", y) + h,
-                                                       self.c("table_high", y) - h) - tol),
-             "cube_below_table": smooth_hinge(s["table_z"] + h - cube[:, 2] - tol)}
-        cube_half = torch.full((3,), h, dtype=y.dtype)
+             "cube_off_table": smooth_hinge(box_excess(cube[:, :1], self.c("table_low", y)[1:] + h,
+                                                       self.c("table_high", y)[1:] - h) - tol),
+             "cube_below_table": smooth_hinge(s["table_z"] + h - cube[:, 1] - tol)}
+        cube3, cube_half = torch.cat([torch.zeros_like(cube[:, :1]), cube], -1), torch.full((3,), h, dtype=y.dtype)
         for part, (c, half) in self.parts(y).items():
-            v[f"{part}_cube_overlap"] = smooth_hinge(box_overlap(c, half, cube, cube_half) - tol)
+            v[f"{part}_cube_overlap"] = smooth_hinge(box_overlap(c, half, cube3, cube_half) - tol)
         # Above its resting height the cube must be held: centred between closed pads.
         hold = torch.cat([smooth_hinge(self.cube_rel(y).abs() - self.c("hold_tol", y)),
                           smooth_hinge((grip - 2 * h).abs() - s["grip_hold_tol"])[:, None]], -1)
-        lifted = smooth_hinge(cube[:, 2] - envs.cube_rest_z(s))
+        lifted = smooth_hinge(cube[:, 1] - envs.cube_rest_z(s))
         v["cube_unsupported"] = torch.minimum(lifted, safe_norm(hold, eps=1e-6) - 1e-6)
         return v
 
     def energy_terms(self, y_t, y_next):
         """hand_speed / grip_speed: per-step displacement within the actuator bounds; cube_lift: the cube's potential
-        energy rises only when a closed grip holds it (no other work lifts it): d cube_z <= 0 unless held at t."""
-        s, d = self.scene, y_next[:, :7] - y_t[:, :7]
-        _, held, _ = self.grasp(self.to_ode(y_t))
-        return {"hand_speed": smooth_hinge(d[:, :3].abs() - SERVO_SLACK * s["hand_step"]).sum(-1),
-                "grip_speed": smooth_hinge(d[:, 3].abs() - SERVO_SLACK * s["grip_step"]),
-                "cube_lift": (1 - held) * smooth_hinge(d[:, 6] - s["contact_tol"])}
+        energy rises only when a closed grip holds it (no other work lifts it): d cube_z <= 0 unless held at t or at
+        t + 1 (a grasp that closes within the step)."""
+        s, d = self.scene, y_next[:, :5] - y_t[:, :5]
+        held = torch.maximum(self.grasp(self.to_ode(y_t))[1], self.grasp(self.to_ode(y_next))[1])
+        return {"hand_speed": smooth_hinge(d[:, :2].abs() - SERVO_SLACK * s["hand_step"]).sum(-1),
+                "grip_speed": smooth_hinge(d[:, 2].abs() - SERVO_SLACK * s["grip_step"]),
+                "cube_lift": (1 - held) * smooth_hinge(d[:, 4] - s["contact_tol"])}
 
     def controller(self, y, y_goal):
         """Open above the cube, descend, close, carry the cube to its goal (release on a table goal),
         then take the hand to its goal."""
         s = self.scene
         h, step = s["cube_half"], s["hand_step"]
-        off = self.c("grasp_offset", y) * torch.tensor([0.0, 0.0, 1.0], dtype=y.dtype)
-        hand, grip, cube, cube_goal = y[:, :3], y[:, 3:4], y[:, 4:7], y_goal[:, 4:7]
+        off = y.new_tensor([0.0, s["grasp_offset"]])
+        hand, grip, cube, cube_goal = y[:, :2], y[:, 2:3], y[:, 3:5], y_goal[:, 3:5]
         clear_z = s["table_z"] + 2 * h + s["pad_half"][2] + 0.015  # pads clear a cube on the table
-        table_goal = cube_goal[:, 2:3] <= envs.cube_rest_z(s)
+        table_goal = cube_goal[:, 1:2] <= envs.cube_rest_z(s)
         _, held, rel = self.grasp(y)
         held = (held > 0.5)[:, None]
         open_, close = torch.ones_like(grip), -torch.ones_like(grip)
         act = lambda target, g: torch.cat([_toward(target, hand, step), g], -1)  # noqa: E731  [hand to target, grip]
         # Holding: carry (high enough to clear the table while far), release on a table goal.
         carry = cube_goal - off - rel
-        far_xy = safe_norm(cube[:, :2] - cube_goal[:, :2])[:, None]
-        carry_hi = torch.cat([carry[:, :2], torch.maximum(carry[:, 2:3], torch.full_like(grip, clear_z))], -1)
-        carry_target = torch.where(far_xy > 0.03, carry_hi, carry)
-        placed = table_goal & ((cube[:, 2:3] - cube_goal[:, 2:3]).abs() < 0.004) & (far_xy < 0.005)
+        far = (cube[:, :1] - cube_goal[:, :1]).abs()
+        carry_hi = torch.cat([carry[:, :1], torch.maximum(carry[:, 1:2], torch.full_like(grip, clear_z))], -1)
+        carry_target = torch.where(far > 0.03, carry_hi, carry)
+        placed = table_goal & ((cube[:, 1:2] - cube_goal[:, 1:2]).abs() < 0.004) & (far < 0.005)
         a_held = torch.where(placed, act(hand, open_), act(carry_target, close))
         # Not holding: done -> hand to its goal; else approach from above, open, descend, close.
         done = safe_norm(cube - cube_goal)[:, None] < 0.015
-        xy_err = safe_norm(hand[:, :2] - cube[:, :2])[:, None]
-        above = torch.cat([cube[:, :2], torch.clamp(cube[:, 2:3] - off[2], min=clear_z)], -1)
-        lift_first = torch.cat([hand[:, :2], torch.full_like(grip, clear_z)], -1)
+        y_err = (hand[:, :1] - cube[:, :1]).abs()
+        above = torch.cat([cube[:, :1], torch.clamp(cube[:, 1:2] - off[1], min=clear_z)], -1)
+        lift_first = torch.cat([hand[:, :1], torch.full_like(grip, clear_z)], -1)
         grasp_at = cube - off
         a_free = torch.where(
-            xy_err > 0.008,
-            torch.where((hand[:, 2:3] < clear_z - 0.01) & (xy_err > 0.02), act(lift_first, open_), act(above, open_)),
-            torch.where((grip < 2 * h + 0.02) & (hand[:, 2:3] > grasp_at[:, 2:3] + 0.01), act(hand, open_),
-                        torch.where((hand[:, 2:3] - grasp_at[:, 2:3]).abs() > 0.004, act(grasp_at, open_),
+            y_err > 0.008,
+            torch.where((hand[:, 1:2] < clear_z - 0.01) & (y_err > 0.02), act(lift_first, open_), act(above, open_)),
+            torch.where((grip < 2 * h + 0.02) & (hand[:, 1:2] > grasp_at[:, 1:2] + 0.01), act(hand, open_),
+                        torch.where((hand[:, 1:2] - grasp_at[:, 1:2]).abs() > 0.004, act(grasp_at, open_),
                                     act(grasp_at, close))))
         # Done: lift straight up out of the way first, then go to the hand goal (open).
-        leave = (hand[:, 2:3] < clear_z - 0.005) & (xy_err < 0.03)
-        a_done = torch.where(leave, act(lift_first, open_), act(y_goal[:, :3], open_))
+        leave = (hand[:, 1:2] < clear_z - 0.005) & (y_err < 0.03)
+        a_done = torch.where(leave, act(lift_first, open_), act(y_goal[:, :2], open_))
         return torch.where(held, a_held, torch.where(done, a_done, a_free))
 
 

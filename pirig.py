@@ -621,27 +621,34 @@ def image_distance(x, x_goal):
 
 def evaluate(eval_envs, space, agent, eval_goals, seeds):
     """Stage 4: the paper's metrics at the last step of one deterministic episode per fixed goal (means), the share of
-    episodes whose object moved over 1 cm, and the "not moved" reference: the object distance had it stayed at its
-    (seeded) reset. The episodes run in lockstep, one env each (E of them), behind one batched encode and one actor
+    episodes whose object moved over 1 cm, the "not moved" reference (the object distance had it stayed at its
+    (seeded) reset), the hand's closest approach to the object (env.hand_object_distance, mean over episodes) and
+    the share of the episodes with a goal in the air that lifted the object 1 cm at some step (NaN: no such goal). The episodes run in lockstep, one env each (E of them), behind one batched encode and one actor
     call per step."""
     goals, x_goals = eval_goals
     first = [env.reset(seed=seeds.eval_reset + i, goal=g)[0] for i, (env, g) in enumerate(zip(eval_envs, goals))]
     x0 = np.stack([f["image"] for f in first]) if space.latent else None  # (E, 84, 84, 3): CC-RIG's contexts
     z_g, o, obs = space.eval_goals(first, x_goals, x0), space.observe_batch(first, x0), first
-    for _ in range(eval_envs[0].max_episode_steps):
+    env0, states = eval_envs[0], np.stack([f["state"] for f in first])
+    approach, lifted = env0.hand_object_distance(states), env0.lifted(states)
+    for _ in range(env0.max_episode_steps):
         steps = [env.step(a) for env, a in zip(eval_envs, agent.act(o, z_g))]  # (E, A) actions
         obs, infos = [s[0] for s in steps], [s[4] for s in steps]
         o = space.observe_batch(obs, x0)  # obs = next_obs
+        states = np.stack([ob["state"] for ob in obs])
+        approach, lifted = np.fmin(approach, env0.hand_object_distance(states)), lifted | env0.lifted(states)
         if all(s[2] or s[3] for s in steps):  # truncation is a time limit: every episode has the same length
             break
-    obj = eval_envs[0].object_index
+    obj = env0.object_index
     rows = [dict(object_distance=info["object_distance"], hand_distance=info["hand_distance"],
                  vae_distance=float(np.linalg.norm(z_T - g_)) if space.latent else float("nan"),
                  image_distance=image_distance(ob["image"], x_g), success=float(info["success"]),
                  moved=float(np.linalg.norm(ob["achieved_goal"][obj] - f["achieved_goal"][obj]) > 0.01),  # > 1 cm
                  not_moved_distance=float(np.linalg.norm(f["achieved_goal"][obj] - goal[obj])))  # left at its start
             for ob, info, z_T, g_, x_g, f, goal in zip(obs, infos, o, z_g, x_goals, first, goals)]
-    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    held = env0.lifted(np.stack([env0.goal_to_state(g) for g in goals]))  # goals with the object in the air
+    return {**{k: float(np.mean([r[k] for r in rows])) for k in rows[0]}, "closest_approach": float(np.mean(approach)),
+            "lifted": float(lifted[held].mean()) if held.any() else float("nan")}
 
 
 class StateRegressor(nn.Module):

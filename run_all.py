@@ -320,16 +320,19 @@ def plot_curves(res, env_name, path):
 
 def table1(res, env_name):
     """Table 1 of one env: a row per method, the "not moved" row, the methods that left the object unmoved."""
+    extra = env_name == "pickplace"  # what happened to the cube: how near the hand came, whether it rose
     lines = [f"### {ENV_LABEL[env_name]}", "",
              "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | moved | "
-             "goal validity | paper VAE | paper Image | paper Object |", "|---" * 12 + "|"]
-    ref, words = {}, []
+             + "closest approach (m) | lifted | " * extra + "goal validity | paper VAE | paper Image | paper Object |",
+             "|---" * (12 + 2 * extra) + "|"]
+    ref, words, still = {}, [], []
     for method in pirig.METHODS:
         finals = [f for f, _ in res.get((env_name, method), [])]
         if not finals:
             continue
-        cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in zip(
-            ("vae_distance", "image_distance", "object_distance", "hand_distance", "success", "moved"), (3, 3, 3, 3, 2, 2))]
+        keys = ("vae_distance", "image_distance", "object_distance", "hand_distance", "success", "moved",
+                *("closest_approach", "lifted") * extra)
+        cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in zip(keys, (3, 3, 3, 3, 2, 2, 3, 2))]
         val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f.get("goal_validity_rate") for f in finals]), 2)
         paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
         mixed = " †" * any(code_of(f) != code_versions(res)[1] for f in finals)
@@ -338,18 +341,24 @@ def table1(res, env_name):
         ref.update({f["seed"]: f["not_moved_distance"] for f in finals if "not_moved_distance" in f})
         (obj, ci), moved = mean_ci([f["object_distance"] for f in finals]), [f.get("moved") for f in finals]
         r, r_ci = mean_ci(list(ref.values())) if ref else (None, None)  # intervals overlap: not moved
-        if ref and (len(finals) > 1 and abs(obj - r) <= (ci or 0.0) + (r_ci or 0.0) or set(moved) == {0.0}):
+        if set(moved) == {0.0}:
+            still.append(METHOD_LABEL[method])
+        elif ref and len(finals) > 1 and abs(obj - r) <= (ci or 0.0) + (r_ci or 0.0):
             words.append(METHOD_LABEL[method])
     if ref:
         lines.append(f"| *not moved* (object left at its start) | {len(ref)} | | | "
-                     f"{fmt(*mean_ci(list(ref.values())))} | | | 0.00 | | | | |")
+                     f"{fmt(*mean_ci(list(ref.values())))} | | | 0.00 | " + "| | " * extra + "| | | |")
     runs = [run for (e, _), env_runs in res.items() if e == env_name for run in env_runs]
     epochs, steps = sorted({len(rows) for _, rows in runs}), sorted({int(f["env_steps"]) for f, _ in runs})
     lines += ["", f"Epochs per run: {epochs}; env steps per run: {steps}. 'moved': share of evaluation "
-              "episodes whose object ended more than 1 cm from its start."]
+              "episodes whose object ended more than 1 cm from its start." + extra * (
+                  " 'closest approach': the hand's least distance from the cube's grasp pose in an episode (mean); "
+                  "'lifted': share of the episodes with a goal in the air whose cube rose 1 cm.")]
+    if still:
+        lines.append(f"Never moved the object: {', '.join(still)} (no evaluation episode moved it by 1 cm).")
     if words:
-        lines.append(f"Did not move the object: {', '.join(words)} (object distance within the 'not moved' "
-                     "interval, or no episode moved it by 1 cm).")
+        lines.append(f"Not nearer than 'not moved': {', '.join(words)} (the object distance's interval overlaps "
+                     "the 'not moved' one, though some episodes moved it).")
     return lines + [""]
 
 

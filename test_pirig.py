@@ -190,10 +190,10 @@ def test_every_sampled_goal_is_valid(all_envs, name):
     states = np.stack([env.goal_to_state(g) for g in goals])
     assert np.all(env.is_valid(states))
     assert np.allclose(states[:, env._goal_index], goals, atol=1e-6)  # goal_to_state keeps the goal
-    if name == "pickplace":  # about half the goals hold the cube in the air
-        air = goals[:, 5] > env.scene["cube_half"] + 0.01
-        assert 0.35 < air.mean() < 0.65
-        assert np.all(goals[air, 5] >= env.scene["cube_air_z"][0])
+    if name == "pickplace":  # three goals in four hold the cube in the air (multiworld's YZEasy)
+        air = goals[:, 3] > env.scene["cube_half"] + 0.01
+        assert 0.68 < air.mean() < 0.82
+        assert np.all(goals[air, 3] >= env.scene["cube_goal_low"][1])
 
 
 def test_is_valid_rejects_hand_made_invalid_states(all_envs):
@@ -221,14 +221,14 @@ def test_is_valid_rejects_hand_made_invalid_states(all_envs):
     # a pad inside a cube lying on the table
     s = pick.scene
     h, off, gmax = s["cube_half"], s["grasp_offset"], s["grip_range"][1]
-    held = np.array([0.0, 0.6, 0.15, 2 * h, 0.0, 0.6, 0.15 + off], np.float32)
-    resting = np.array([0.1, 0.6, 0.2, gmax, 0.0, 0.6, h], np.float32)
-    floating = np.array([0.1, 0.6, 0.2, gmax, 0.0, 0.6, 0.12], np.float32)
+    held = np.array([0.6, 0.1, 2 * h, 0.6, 0.1 + off], np.float32)  # (hand y, z, grip, cube y, z)
+    resting = np.array([0.6, 0.12, gmax, 0.6, h], np.float32)
+    floating = np.array([0.55, 0.13, gmax, 0.7, 0.12], np.float32)
     open_grip = held.copy()
-    open_grip[3] = gmax
+    open_grip[2] = gmax
     below = resting.copy()
-    below[6] = h - 0.01
-    pad_in_cube = np.array([0.0 + h + 0.005, 0.6, 0.03, gmax, 0.0, 0.6, h], np.float32)
+    below[4] = h - 0.01
+    pad_in_cube = np.array([0.6, 0.03, 0.02, 0.6, h], np.float32)  # the pads closed inside a resting cube
     assert pick.is_valid(held) and pick.is_valid(resting)
     assert not pick.is_valid(floating) and pick.violations(floating)["cube_unsupported"] > 0.05
     assert not pick.is_valid(open_grip)
@@ -269,19 +269,18 @@ def test_render_empty_hides_every_moving_part_and_nothing_else(all_envs, name):
 def test_pickplace_enclosure_keeps_a_thrown_cube_on_the_table_and_is_not_drawn():
     env = envs.make("pickplace")
     s = env.scene
-    (x0, y0), (x1, y1) = s["table_low"], s["table_high"]
+    y0, y1 = s["table_low"][1], s["table_high"][1]
     # a cube let go at the top of the hand box, flying at 2 m/s toward a wall and up: it would
     # clear the 4 cm wall (and then fall forever) without the invisible enclosure
-    state = np.array([-0.1, 0.5, 0.25, s["grip_range"][1], 0.0, 0.7, 0.2], np.float32)
+    state = np.array([0.55, 0.13, s["grip_range"][1], 0.7, 0.2], np.float32)
     h = s["cube_half"] + s["contact_tol"]
-    for v in [(0.0, 2.0, 1.0), (2.0, 0.0, 2.0), (0.0, 0.0, 4.0)]:
+    for v in [(2.0, 1.0), (-2.0, 2.0), (0.0, 4.0)]:
         env.reset(seed=0)
         env.set_state(state)
-        env.data.qvel[5:8] = v
-        cubes = np.array([env.step(np.zeros(4), render=False)[0]["state"][4:7] for _ in range(50)])
-        assert np.all(cubes[:, 0] >= x0 + h - 0.01) and np.all(cubes[:, 0] <= x1 - h + 0.01)
-        assert np.all(cubes[:, 1] >= y0 + h - 0.01) and np.all(cubes[:, 1] <= y1 - h + 0.01)
-        assert np.all(cubes[:, 2] < s["enclosure_height"]) and cubes[-1, 2] == pytest.approx(s["cube_half"], abs=0.005)
+        env.data.qvel[4:6] = v
+        cubes = np.array([env.step(np.zeros(3), render=False)[0]["state"][3:5] for _ in range(50)])
+        assert np.all(cubes[:, 0] >= y0 + h - 0.01) and np.all(cubes[:, 0] <= y1 - h + 0.01)
+        assert np.all(cubes[:, 1] < s["enclosure_height"]) and cubes[-1, 1] == pytest.approx(s["cube_half"], abs=0.005)
     # the enclosure is in geom group 3, which the renderer leaves out: moving it away changes no pixel
     ids = [i for i in range(env.model.ngeom) if (env.model.geom(i).name or "").startswith(("enclosure", "lid"))]
     assert len(ids) == 5 and all(env.model.geom_group[i] == 3 for i in ids)
@@ -304,8 +303,8 @@ def test_camera_matrix_projects_to_rendered_centroid(all_envs, name, part, colou
     for _ in range(8):
         state = env.sample_state(rng)
         if name == "pickplace":  # cube on the table somewhere, hand out of the way above it
-            cube = np.append(rng.uniform((-0.2, 0.45), (0.2, 0.75)), env.scene["cube_half"])
-            state = np.array([-0.5 * cube[0], 0.7, 0.25, 0.08, *cube], np.float32)
+            cube = np.array([rng.uniform(0.48, 0.72), env.scene["cube_half"]])
+            state = np.array([0.65 if cube[0] < 0.6 else 0.55, 0.13, 0.08, *cube], np.float32)
             assert env.is_valid(state)
         rows, cols = np.nonzero(_mask(env.render(state), colour))
         assert len(rows) >= 4
@@ -328,8 +327,8 @@ def test_scripted_controller_solves_task(all_envs, name):
             obs, _, _, truncated, info = env.step(expert(obs["state"], goal_state))
         assert truncated
         successes += info["success"]
-        if name == "pickplace" and obs["desired_goal"][5] > 0.05 and info["success"]:
-            lifted += obs["state"][6] > 0.04  # the cube really is up in the air
+        if name == "pickplace" and obs["desired_goal"][3] > 0.05 and info["success"]:
+            lifted += obs["state"][4] > 0.04  # the cube really is up in the air
     assert successes >= 0.9 * n
     if name == "pickplace":
         assert lifted >= 3
@@ -452,7 +451,7 @@ def test_model_layout_and_keypoints_match_env(name):
 @pytest.mark.parametrize("name,part,idx", [
     ("reacher", "joints", [0, 1]), ("reacher", "tip", [2, 3]),
     ("pusher", "hand", [0, 1]), ("pusher", "puck", [2, 3]),
-    ("pickplace", "hand", [0, 1, 2]), ("pickplace", "grip", [3]), ("pickplace", "cube", [4, 5, 6]),
+    ("pickplace", "hand", [0, 1]), ("pickplace", "grip", [2]), ("pickplace", "cube", [3, 4]),
 ])
 def test_one_step_prediction_beats_nothing_moves(name, part, idx):
     """On simulator transitions in which the part moved (> 1 mm or 1 mrad), the model's one-step
@@ -469,11 +468,11 @@ def test_pickplace_cube_events_each_beat_nothing_moves(event):
     """The cube's contact events one by one: pushed sideways (|dz| < 2 mm), lifted (dz > 5 mm),
     falling (dz < -5 mm; the simulator's velocity enters via to_ode)."""
     s, s2, pred = one_step("pickplace")
-    d = s2[:, 4:7] - s[:, 4:7]
-    mask = {"push": (d[:, :2].norm(dim=-1) > 1e-3) & (d[:, 2].abs() < 2e-3),
-            "lift": d[:, 2] > 5e-3, "fall": d[:, 2] < -5e-3}[event]
+    d = s2[:, 3:5] - s[:, 3:5]  # (cube y, cube z)
+    mask = {"push": (d[:, 0].abs() > 1e-3) & (d[:, 1].abs() < 2e-3),
+            "lift": d[:, 1] > 5e-3, "fall": d[:, 1] < -5e-3}[event]
     assert mask.sum() >= 20, f"too few {event} transitions ({int(mask.sum())})"
-    r = ratio(s, s2, pred, [4, 5, 6], mask)
+    r = ratio(s, s2, pred, [3, 4], mask)
     assert r >= 2.0, f"cube {event}: nothing-moves error / model error = {r:.2f}"
 
 
@@ -501,13 +500,11 @@ def _scripted_case(case):
     s = envs.SCENE["pickplace"]
     h, off, gmax = s["cube_half"], s["grasp_offset"], s["grip_range"][1]
     if case == "pickplace_drop":  # held in the air, then the gripper opens: free fall onto the table
-        cube = [0.02, 0.6, 0.15]
-        return "pickplace", [0.02, 0.6, 0.15 - off, 2 * h, *cube], [[0, 0, 0, 1.0]] * 10, [4, 5, 6]
+        return "pickplace", [0.6, 0.1 - off, 2 * h, 0.6, 0.1], [[0, 0, 1.0]] * 10, [3, 4]
     if case == "pickplace_grasp_lift":  # close on a cube on the table, then lift it
-        return ("pickplace", [0.02, 0.6, h - off, gmax, 0.02, 0.6, h],
-                [[0, 0, 0, -1.0]] * 3 + [[0, 0, 1.0, -1.0]] * 6, [4, 5, 6])
-    # a closed gripper sweeps sideways into a cube on the table: the pad shoves it
-    return "pickplace", [-0.06, 0.6, h - off, 0.0, 0.02, 0.6, h], [[1.0, 0, 0, -1.0]] * 6, [4, 5, 6]
+        return "pickplace", [0.6, h - off, gmax, 0.6, h], [[0, 0, -1.0]] * 3 + [[0, 1.0, -1.0]] * 6, [3, 4]
+    # a closed gripper sweeps sideways (along y) into a cube on the table: the pad shoves it
+    return "pickplace", [0.55, h - off, 0.0, 0.6, h], [[1.0, 0, -1.0]] * 6, [3, 4]
 
 
 @pytest.mark.parametrize("case", ["reacher_into_limits", "pusher_push", "pusher_pinned_at_wall",
@@ -563,14 +560,14 @@ def _invalid_states(name):
                 (np.array([0.0, 0.6, 0.01, 0.6]), "hand_puck_overlap")]
     h, off, gmax = s["cube_half"], s["grasp_offset"], s["grip_range"][1]
     rest = s["table_z"] + h
-    return [(np.array([0.0, 0.6, 0.15, gmax, -0.1, 0.6, rest + 0.05]), "cube_unsupported"),  # floating
-            (np.array([0.0, 0.6, 0.15, 2 * h, 0.0, 0.6, 0.15 + off - 0.03]), "cube_unsupported"),  # slipped
-            (np.array([0.0, 0.6, 0.15, gmax, -0.1, 0.6, rest - 0.015]), "cube_below_table"),
-            (np.array([0.0, 0.6, s["hand_high"][2] + 0.03, gmax, -0.1, 0.6, rest]), "hand_box"),
-            (np.array([0.0, 0.6, 0.15, gmax + 0.02, -0.1, 0.6, rest]), "grip_range"),
-            (np.array([0.0, 0.6, 0.15, gmax, s["table_high"][0] + 0.02, 0.6, rest]), "cube_off_table"),
-            (np.array([0.0, 0.6, rest - off, gmax, -gmax / 2 - 0.006, 0.6, rest]), "pad_l_cube_overlap"),
-            (np.array([0.0, 0.6, rest - off, gmax, gmax / 2 + 0.006, 0.6, rest]), "pad_r_cube_overlap")]
+    closed_on = np.array([0.6, rest - off, 0.02, 0.6, rest])  # pads closed inside a resting cube (both)
+    return [(np.array([0.6, 0.13, gmax, 0.5, rest + 0.05]), "cube_unsupported"),  # floating (hand y, z, grip, cube y, z)
+            (np.array([0.6, 0.1, 2 * h, 0.6, 0.1 + off - 0.03]), "cube_unsupported"),  # slipped
+            (np.array([0.6, 0.13, gmax, 0.5, rest - 0.015]), "cube_below_table"),
+            (np.array([0.6, s["hand_high"][1] + 0.03, gmax, 0.5, rest]), "hand_box"),
+            (np.array([0.6, 0.13, gmax + 0.02, 0.5, rest]), "grip_range"),
+            (np.array([0.6, 0.13, gmax, s["table_high"][1] + 0.02, rest]), "cube_off_table"),
+            (closed_on, "pad_l_cube_overlap"), (closed_on, "pad_r_cube_overlap")]
 
 
 @pytest.mark.parametrize("name", envs.ENVS)
@@ -622,10 +619,10 @@ def _reach_cases(name, start):
         far[2] = s["table_high"][0] + 0.05  # puck goal beyond the wall
         return near, far
     near = start.copy()
-    near[:3] = start[4:7] - np.array([0.0, 0.0, s["grasp_offset"]]) + np.array([0.0, 0.0, 0.05])
-    near[3], near[6] = 2 * s["cube_half"], start[6] + 0.05  # cube picked up 5 cm
+    near[:2] = start[3:5] - np.array([0.0, s["grasp_offset"]]) + np.array([0.0, 0.05])
+    near[2], near[4] = 2 * s["cube_half"], start[4] + 0.05  # cube picked up 5 cm
     far = near.copy()
-    far[:2] += (0.15, 0.1)  # cube in the air with the hand 18 cm away: nothing holds it there
+    far[3] = 0.5  # cube in the air 5 cm beyond the hand's reach in y: nothing can hold it there
     return near, far
 
 
@@ -653,7 +650,7 @@ def test_reachability_rollout_matches_simulator_under_same_controller(name):
     controller from the same start ends at about the same goal distance (short horizons, so
     that the goals are only partly reached and the distances differ)."""
     env, m = envs.make(name), physics.PHYSICS[name]
-    horizon = {"reacher": 3, "pusher": 15, "pickplace": 15}[name]
+    horizon = {"reacher": 3, "pusher": 15, "pickplace": 6}[name]
     rng = np.random.default_rng(5)
     d_model, d_sim, r_model = [], [], []
     for k in range(6):
@@ -1432,8 +1429,11 @@ def test_ccrig_encode_with_its_context_computed_once_matches_the_full_encoder(al
 
 
 class ZeroAgent:
+    def __init__(self, action_dim=2):
+        self.action_dim = action_dim
+
     def act(self, o, g):
-        return np.zeros((len(o), 2), np.float32)
+        return np.zeros((len(o), self.action_dim), np.float32)
 
 
 def test_not_moved_reference_is_what_an_agent_that_never_acts_scores(all_envs):
@@ -1447,6 +1447,35 @@ def test_not_moved_reference_is_what_an_agent_that_never_acts_scores(all_envs):
     assert m["moved"] == 0.0
     assert m["object_distance"] == pytest.approx(m["not_moved_distance"], abs=2e-3)
     assert m["not_moved_distance"] > 0.05  # the goals are away from the start
+    assert m["closest_approach"] > 0.05 and np.isnan(m["lifted"])  # the pusher has no goal in the air
+
+
+class ScriptedAgent:
+    """The physics model's scripted controller as an agent of the Oracle's goal space (true states and goals)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def act(self, o, g):
+        return np.stack([physics.PHYSICS[self.env.name].act(s, self.env.goal_to_state(goal)) for s, goal in zip(o, g)])
+
+
+@pytest.mark.parametrize("agent_kind", ["scripted", "still"])
+def test_evaluate_reports_how_near_the_hand_came_and_which_cubes_rose(all_envs, agent_kind):
+    env = all_envs["pickplace"]
+    cfg = pirig.Config(eval_goals=8, seed=1)
+    space = pirig.OracleGoals(env, None, cfg, np.random.default_rng(0), None)
+    eval_envs = [envs.make("pickplace") for _ in range(cfg.eval_goals)]
+    goals = pirig.evaluation_goals(env, cfg)
+    assert 0 < env.lifted(np.stack([env.goal_to_state(g) for g in goals[0]])).sum() < 8  # goals in the air and not
+    agent = ScriptedAgent(env) if agent_kind == "scripted" else ZeroAgent(env.action_dim)
+    m = pirig.evaluate(eval_envs, space, agent, goals, pirig.seeds_of(cfg))
+    for e in eval_envs:
+        e.close()
+    if agent_kind == "scripted":  # it grasps the cubes it must move and lifts every one asked to rise
+        assert m["closest_approach"] < 0.02 and m["lifted"] == 1.0 and m["success"] == 1.0
+    else:  # a hand that stays 11 cm above the cube at its reset
+        assert m["closest_approach"] > 0.08 and m["lifted"] == 0.0 and m["moved"] == 0.0
 
 
 class NoisyReader:
@@ -1476,14 +1505,14 @@ def hand_made_invalid_states(env, rng, k):
             s[j] = hi + rng.uniform(0.4, 0.7) if rng.random() < 0.5 else lo - rng.uniform(0.4, 0.7)
             s = env._state_from_q(s[:2])[0]
         else:
-            s[4:7] = (rng.uniform(-0.1, 0.1), rng.uniform(0.55, 0.65), rng.uniform(0.08, 0.18))
-            s[:3] = (s[4] + rng.choice([-0.1, 0.1]), s[5], 0.2)
+            s[3:5] = (rng.uniform(0.55, 0.65), rng.uniform(0.06, 0.1))  # the cube in the air, the hand away
+            s[:3] = (0.55 if s[3] > 0.6 else 0.65, 0.13, env.scene["grip_range"][1])
         assert not env.is_valid(s)
         out.append(s)
     return np.stack(out)
 
 
-READ_NOISE = {"reacher": (0.05, 0.05, 0.005, 0.005), "pusher": (0.01,) * 4, "pickplace": (0.01,) * 3 + (0.005,) + (0.01,) * 3}
+READ_NOISE = {"reacher": (0.05, 0.05, 0.005, 0.005), "pusher": (0.01,) * 4, "pickplace": (0.01,) * 2 + (0.005,) + (0.01,) * 2}
 
 
 @pytest.mark.parametrize("name", envs.ENVS)
@@ -1685,7 +1714,7 @@ def test_report_lists_judges_not_moved_reference_and_paired_ablations(tmp_path):
     assert "**Runs of 2 code versions are in this folder**" in report and "| bbbbbbbbbbbb | pusher/pirig/seed1 |" in report
     assert "judge of seed 0: accepts 0.90" in report and "judge of seed 2: accepts 0.92" in report
     assert "| *not moved* (object left at its start) | 3 | | | 0.110 ± 0.025 |" in report
-    assert "Did not move the object: RIG " in report
+    assert "Never moved the object: RIG " in report
     row = next(line for line in report.splitlines() if line.startswith("| pz_goals | 3 |"))
     assert "| 0.051 ± 0.002 | 0.020 ± 0.000 |" in row  # mean, then the paired difference (exactly 0.02)
 
