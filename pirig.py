@@ -727,10 +727,11 @@ def render_compare(judge, env, images, start=None, valid=True):
 
 
 def train_state_regressor(data, calib, env, cfg, log=print):
-    """The validity judge of one (env, seed): a state regressor fitted on the frames of `data`, and tau,
-    the 95th percentile of validity_gap on half of `calib`, real frames of a separately seeded
-    exploration (no method sets tau, and the regressor has seen none of them) -> dict(model,
-    tau, error per state component, acceptance of calib's other half and of the empty scene)."""
+    """The validity judge of one (env, seed): a state regressor fitted on the frames of `data`, and tau, the 95th
+    percentile of validity_gap on half of `calib`, real frames of a separately seeded exploration (no method sets tau,
+    and the regressor has seen none of them), and tau_residual, about the most part pixels the best valid render leaves
+    unexplained there (unexplained) -> dict(model, tau, tau_residual, error per state component, acceptance of calib's other half and of the
+    empty scene)."""
     seed_everything(seeds_of(cfg).judge)
     rng = np.random.default_rng(seeds_of(cfg).judge)
     mean, std = vae.state_normaliser(data["state"])
@@ -750,7 +751,10 @@ def train_state_regressor(data, calib, env, cfg, log=print):
     err = np.abs(model.eval().predict(calib["image"][:half]) - calib["state"][:half]).mean(0)
     names = envs.SCENE[env.name]["state_names"]
     judge = dict(model=model, error={k: float(e) for k, e in zip(names, err)}, sweeps=cfg.judge_sweeps)
-    judge["tau"] = float(np.quantile(validity_gap(judge, env, calib["image"][:half])[0], 0.95))
+    gap, _, renders, _ = validity_gap(judge, env, calib["image"][:half])
+    judge["tau"] = float(np.quantile(gap, 0.95))
+    # unexplained pixels: the 99th percentile on real frames, plus 3 (a part shows from 4 px: centroids)
+    judge["tau_residual"] = float(np.quantile(unexplained(env, calib["image"][:half], renders), 0.99)) + 3
     judge.update(real_accept=accept_rate(judge, env, calib["image"][half:]),
                  empty_accept=accept_rate(judge, env, env.render_empty()[None]))
     log(f"[validity judge] {cfg.regressor_epochs} epochs in {time.time() - t0:.0f} s | mean abs error on new "
@@ -768,17 +772,34 @@ def validity_gap(judge, env, images):
     return d - d_any, d, renders, states
 
 
+def unexplained(env, images, renders, margin=4):
+    """What the renders leave unexplained -> (B,): the most pixels of one moving part's colour (envs.part_masks) that
+    the image shows farther than `margin` px from where its render draws that part. A valid scene's blur or a render a
+    pixel off leaves ~0; a part no state draws (a second puck) leaves its whole area."""
+    frames = images if isinstance(images, np.ndarray) else as_uint8(torch.as_tensor(images))
+    shown, drawn = envs.part_masks(env.name, frames), envs.part_masks(env.name, renders)
+    extra = []
+    for part in envs.PARTS[env.name]:
+        near = nn.functional.max_pool2d(torch.as_tensor(drawn[part][:, None], dtype=torch.float32), 2 * margin + 1, 1,
+                                        margin)[:, 0].numpy() > 0
+        extra.append((shown[part] & ~near).sum((1, 2)))
+    return np.max(extra, 0)
+
+
 def judge_accepts(judge, env, images):
     """The judge's verdict -> (accepted (B,) bool, renders): an image is physically valid when a valid state explains
-    it within tau as well as a state of any kind does (validity_gap), better than the empty scene does (an image whose
-    objects faded away) and no worse than with any one moving part hidden (env.render_without: an image lacking the
-    hand is explained better without it; a tie: the part is out of sight)."""
+    it within tau as well as a state of any kind does (validity_gap), leaves no more part pixels unexplained than a
+    real frame's render does (tau_residual: an image with a part no state draws, a second puck, fails however the two
+    descents agree), explains it better than the empty scene does (an image whose objects faded away) and no
+    worse than with any one moving part hidden (env.render_without: an image lacking the hand is explained better
+    without it; a tie: the part is out of sight)."""
     gap, d, renders, states = validity_gap(judge, env, images)
     target = band_pass(images)
     dist = lambda r: (target - band_pass(r)).flatten(1).norm(dim=1).numpy()  # noqa: E731
     complete = d < dist(env.render_empty()[None])
     for part in envs.PARTS[env.name]:
         complete &= d <= dist(np.stack([env.render_without(s, [part]) for s in states])) + 1e-3
+    complete &= unexplained(env, images, renders) <= judge["tau_residual"]
     return (gap <= judge["tau"]) & complete, renders
 
 
@@ -791,7 +812,7 @@ def validity_judge(env, cfg, log=print):
     """The judge of (env, seed), trained once on its own exploration frames (short segments of 10 steps: many states)
     and on renders of valid states spread over the scene, calibrated on every 5th of cfg.judge_calib_frames of another
     exploration, segmented as the methods' data; cached."""
-    name = (f"judge_{env.name}_{cfg.judge_frames}+gap+empty+parts+calib{cfg.judge_calib_frames}_{cfg.regressor_epochs}"
+    name = (f"judge_{env.name}_{cfg.judge_frames}+gap+resid+empty+parts+calib{cfg.judge_calib_frames}_{cfg.regressor_epochs}"
             f"_sweeps{cfg.judge_sweeps}.pt")
     path = cfg.cache_dir and os.path.join(cfg.cache_dir, name)
 

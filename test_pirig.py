@@ -1522,8 +1522,16 @@ def test_render_and_compare_accepts_real_frames_and_rejects_empty_and_invalid_on
     judge = dict(model=NoisyReader(env, np.concatenate([valid, invalid]), READ_NOISE[name], rng),
                  error=dict(zip(env.scene["state_names"], READ_NOISE[name])))
     frames = lambda states: np.stack([env.render(s) for s in states])  # noqa: E731
-    judge["tau"] = float(np.quantile(pirig.validity_gap(judge, env, frames(valid[:60]))[0], 0.95))
+    gap, _, renders, _ = pirig.validity_gap(judge, env, frames(valid[:60]))
+    judge.update(tau=float(np.quantile(gap, 0.95)),
+                 tau_residual=float(np.quantile(pirig.unexplained(env, frames(valid[:60]), renders), 0.99)) + 3)
     assert pirig.accept_rate(judge, env, frames(valid[60:])) >= 0.9  # held-out real frames
+    doubled = []  # two of everything: every moving part of another frame pasted in, read as the first frame's state
+    for a, b in zip(frames(valid[60:80]), frames(valid[80:100])):
+        shown = np.any([m[0] for m in envs.part_masks(name, b[None]).values()], 0)
+        doubled.append(np.where(shown[..., None], b, a))
+    judge["model"].table.update({im.tobytes(): s for im, s in zip(doubled, valid[60:80])})
+    assert pirig.accept_rate(judge, env, np.stack(doubled)) <= 0.1
     x = vae.as_image_tensor(frames(valid[60:]))  # a VAE's blur does not decide: blurred real frames pass too
     blurred = pirig.gaussian_blur(x.reshape(-1, 1, 84, 84), 1.5).reshape(x.shape)
     judge["model"].table.update({np.asarray(b).tobytes(): s for b, s in zip(blurred, valid[60:])})
