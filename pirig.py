@@ -961,7 +961,7 @@ def rl_epoch(epoch, env, space, agent, buffer, cfg, rng, t_env, owed, clock):
         with clock("env_steps"):
             obs, _ = env.reset(seed=int(seed), explore=bool(explore[k]), render=space.latent)
             o, ag, acts, goal, imgs = run_episode(env, space, agent, k, obs, rng, cfg.td3.start_steps - t_env)
-            buffer.add_episode(o, ag, acts, goal, images=imgs, goal_image=space.goal_image if space.images else None)
+            buffer.add_episode(o, ag, acts, goal, images=imgs, goal_image=space.goal_image)
         t_env += len(acts)
         # Eq. (2): the gradient steps owed for this episode's env steps, on HER-relabelled batches
         if t_env >= min(cfg.td3.start_steps, cfg.td3.batch_size):

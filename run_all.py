@@ -325,7 +325,7 @@ def table1(res, env_name):
              "| method | seeds | VAE dist. | Image dist. | Object dist. (m) | hand dist. (m) | success | moved | "
              + "closest approach (m) | lifted | " * extra + "goal validity | paper VAE | paper Image | paper Object |",
              "|---" * (12 + 2 * extra) + "|"]
-    ref, words, still = {}, [], []
+    ref, words, still, main = {}, [], [], code_versions(res)[1]  # main: the code version of most runs
     for method in pirig.METHODS:
         finals = [f for f, _ in res.get((env_name, method), [])]
         if not finals:
@@ -335,7 +335,7 @@ def table1(res, env_name):
         cols = [fmt(*mean_ci([f.get(k) for f in finals]), digits=d) for k, d in zip(keys, (3, 3, 3, 3, 2, 2, 3, 2))]
         val = "N/A (true states)" if method == "oracle" else fmt(*mean_ci([f.get("goal_validity_rate") for f in finals]), 2)
         paper = ["N/A" if v is None else f"{v:.3f}" for v in PAPER_TABLE1[env_name][method]]
-        mixed = " †" * any(code_of(f) != code_versions(res)[1] for f in finals)
+        mixed = " †" * any(code_of(f) != main for f in finals)
         lines.append(f"| {METHOD_LABEL[method]}{mixed} | {len(finals)} | " + " | ".join(cols + [val] + paper) + " |")
         # the reference is the same for every method of a seed (same goals and resets)
         ref.update({f["seed"]: f["not_moved_distance"] for f in finals if "not_moved_distance" in f})
